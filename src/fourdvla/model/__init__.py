@@ -1,0 +1,18 @@
+"""The 4D-VLA model: configuration, processor and network."""
+
+from fourdvla.model.configuration import BACKBONES, FourDVLAConfig
+from fourdvla.model.modeling import FourDVLA, FourDVLAOutput, action_loss
+from fourdvla.model.processor import FourDVLAInputs, FourDVLAProcessor, Sample, ViewInputs, collate
+
+__all__ = [
+    "BACKBONES",
+    "FourDVLA",
+    "FourDVLAConfig",
+    "FourDVLAInputs",
+    "FourDVLAOutput",
+    "FourDVLAProcessor",
+    "Sample",
+    "ViewInputs",
+    "action_loss",
+    "collate",
+]

@@ -1,0 +1,219 @@
+"""FourDVLAConfig: everything that defines a 4D-VLA model, and the backbone presets.
+
+The backbone is stored as the ``InternVLConfig`` dictionary of ``transformers``, so a config.json
+fully describes the architecture and a checkpoint never depends on the hub.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+SAMPLERS = ("mbs", "uniform")
+PHIS = ("thumbnail", "vision")
+TEMPORAL_ENCODINGS = ("concat", "additive", "sinusoidal", "absolute", "none")
+
+# InternViT-300M-448px-V2_5, the vision tower of InternVL2.5 (1B/2B/4B) and InternVL3 (1B/2B).
+_INTERNVIT_300M = {
+    "hidden_size": 1024,
+    "num_hidden_layers": 24,
+    "num_attention_heads": 16,
+    "intermediate_size": 4096,
+    "attention_bias": True,
+    "use_qk_norm": False,
+    "norm_type": "layer_norm",
+    "layer_norm_eps": 1e-6,
+    "layer_scale_init_value": 0.1,
+    "image_size": [448, 448],
+    "patch_size": [14, 14],
+    "use_mean_pooling": True,
+}
+
+
+def _qwen2(hidden, layers, heads, kv_heads, mlp, tie) -> dict:
+    return {
+        "model_type": "qwen2",
+        "hidden_size": hidden,
+        "num_hidden_layers": layers,
+        "num_attention_heads": heads,
+        "num_key_value_heads": kv_heads,
+        "intermediate_size": mlp,
+        "vocab_size": 151674,
+        "max_position_embeddings": 32768,
+        "rms_norm_eps": 1e-6,
+        "rope_parameters": {"rope_type": "default", "rope_theta": 1_000_000.0},
+        "tie_word_embeddings": tie,
+        "use_cache": False,
+    }
+
+
+def _internvl(vision: dict, text: dict) -> dict:
+    return {
+        "vision_config": dict(vision),
+        "text_config": dict(text),
+        "downsample_ratio": 0.5,
+        "projector_hidden_act": "gelu",
+        "vision_feature_layer": -1,
+        "vision_feature_select_strategy": "default",
+    }
+
+
+# Published architectures (random init here; real weights come from a local checkpoint folder).
+# InternVL2.5-2B's language model is InternLM2.5-1.8B, which transformers runs as Llama.
+BACKBONES = {
+    "internvl2.5-1b": _internvl(_INTERNVIT_300M, _qwen2(896, 24, 14, 2, 4864, tie=False)),
+    "internvl2.5-2b": _internvl(
+        _INTERNVIT_300M,
+        {
+            "model_type": "llama",
+            "hidden_size": 2048,
+            "num_hidden_layers": 24,
+            "num_attention_heads": 16,
+            "num_key_value_heads": 8,
+            "intermediate_size": 8192,
+            "vocab_size": 92553,
+            "max_position_embeddings": 32768,
+            "rms_norm_eps": 1e-5,
+            "rope_parameters": {"rope_type": "default", "rope_theta": 1_000_000.0},
+            "tie_word_embeddings": False,
+            "use_cache": False,
+        },
+    ),
+    "internvl2.5-4b": _internvl(_INTERNVIT_300M, _qwen2(2048, 36, 16, 2, 11008, tie=True)),
+    "internvl3-1b": _internvl(_INTERNVIT_300M, _qwen2(896, 24, 14, 2, 4864, tie=False)),
+    "internvl3-2b": _internvl(_INTERNVIT_300M, _qwen2(1536, 28, 12, 2, 8960, tie=True)),
+    # Tiny: builds offline in well under a second; for tests and the CPU demo. The vocabulary size
+    # and image token id are set from the offline tokenizer when the model is built.
+    "tiny": _internvl(
+        {
+            **_INTERNVIT_300M,
+            "hidden_size": 64,
+            "num_hidden_layers": 2,
+            "num_attention_heads": 4,
+            "intermediate_size": 128,
+        },
+        {**_qwen2(64, 2, 4, 2, 128, tie=False), "vocab_size": 0},
+    ),
+}
+
+
+@dataclass(frozen=True)
+class FourDVLAConfig:
+    """A 4D-VLA model: backbone, inputs, the 4D components, head and loss.
+
+    Attributes:
+        internvl: the backbone's ``InternVLConfig`` as a dict.
+        backbone: preset name or checkpoint path the backbone came from (informational).
+        views: camera names of the current frame; the first is the primary view, the only one kept
+            as history (the paper: front + wrist now, front only in history).
+        current_size / history_size: (height, width) in pixels the current views and the history
+            frames are resized to; multiples of 28 (patch 14, pixel-shuffle 2).
+        window: temporal window n in frames; num_frames: k, frames kept including the current one.
+        sampler: "mbs" (memory bank sampling) or "uniform"; phi: its feature extractor.
+        spatial: add the 3D embedding of the patch points (the spatial vision tokens).
+        spatial_hidden / fourier_bands: the embedding MLP's width and its number of Fourier
+            frequency bands (0 = raw coordinates).
+        min_valid_fraction: a patch with fewer valid depth pixels gets no 3D embedding.
+        temporal: "concat" (a learnable token before each frame, the paper's best), "additive"
+            (learnable, added to the frame's tokens), "sinusoidal" (fixed, added), "absolute"
+            (learnable, added, indexed by the frame's absolute step), or "none".
+        max_timestep: size of the absolute-step table (steps beyond it share the last entry).
+        chunk: number of future actions the head predicts; head_hidden: its hidden width.
+        lambda_d: weight of the directional loss; direction_eps: the epsilon of d(x) in the
+            units of the normalised actions.
+        freeze_vision: keep the vision tower frozen (the paper does, in both stages).
+    """
+
+    internvl: dict
+    backbone: str = "tiny"
+    views: tuple[str, ...] = ("agentview",)
+    current_size: tuple[int, int] = (448, 448)
+    history_size: tuple[int, int] = (224, 224)
+    window: int = 20
+    num_frames: int = 6
+    sampler: str = "mbs"
+    phi: str = "thumbnail"
+    spatial: bool = True
+    spatial_hidden: int = 256
+    fourier_bands: int = 8
+    min_valid_fraction: float = 0.1
+    temporal: str = "concat"
+    max_timestep: int = 1024
+    chunk: int = 1
+    head_hidden: int = 1024
+    lambda_d: float = 1.0
+    direction_eps: float = 1e-2
+    freeze_vision: bool = True
+
+    def __post_init__(self):
+        for name in ("views", "current_size", "history_size"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        step = self.patch_size * self.shuffle
+        for name in ("current_size", "history_size"):
+            size = getattr(self, name)
+            if len(size) != 2 or any(s <= 0 or s % step for s in size):
+                raise ValueError(f"{name}: {size} must be (height, width) multiples of {step}")
+        if not self.views or len(set(self.views)) != len(self.views):
+            raise ValueError(f"views: need distinct camera names, got {self.views}")
+        if self.window < 1 or not 1 <= self.num_frames <= self.window:
+            raise ValueError(
+                f"window/num_frames: need 1 <= num_frames <= window, got {self.num_frames}, "
+                f"{self.window}"
+            )
+        for name, allowed in (
+            ("sampler", SAMPLERS),
+            ("phi", PHIS),
+            ("temporal", TEMPORAL_ENCODINGS),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}: {getattr(self, name)!r} is not one of {allowed}")
+        if self.chunk < 1:
+            raise ValueError(f"chunk: must be >= 1, got {self.chunk}")
+        if not 0.0 <= self.min_valid_fraction <= 1.0:
+            raise ValueError(f"min_valid_fraction: must be in [0, 1], got {self.min_valid_fraction}")
+
+    @property
+    def patch_size(self) -> int:
+        patch = self.internvl["vision_config"].get("patch_size", 14)
+        return int(patch[0] if isinstance(patch, (list, tuple)) else patch)
+
+    @property
+    def shuffle(self) -> int:
+        """Pixel-shuffle factor: 2 for InternVL's downsample ratio 0.5."""
+        return round(1 / self.internvl.get("downsample_ratio", 0.5))
+
+    def tokens_per_image(self, size: tuple[int, int]) -> int:
+        """LLM tokens one image of ``size`` (height, width) becomes: 256 at 448, 64 at 224."""
+        step = self.patch_size * self.shuffle
+        return (size[0] // step) * (size[1] // step)
+
+    @classmethod
+    def from_preset(cls, name: str, **overrides) -> FourDVLAConfig:
+        if name not in BACKBONES:
+            raise ValueError(f"preset: unknown {name!r}; choose from {sorted(BACKBONES)}")
+        return cls(internvl=json.loads(json.dumps(BACKBONES[name])), backbone=name, **overrides)
+
+    def replace(self, **changes) -> FourDVLAConfig:
+        unknown = set(changes) - {f.name for f in fields(self)}
+        if unknown:
+            raise ValueError(f"config: unknown fields {sorted(unknown)}")
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> FourDVLAConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"config: unknown fields {sorted(unknown)}")
+        return cls(**data)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2))
+
+    @classmethod
+    def load(cls, path: str | Path) -> FourDVLAConfig:
+        return cls.from_dict(json.loads(Path(path).read_text()))

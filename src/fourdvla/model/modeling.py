@@ -1,0 +1,391 @@
+"""FourDVLA: InternVL with spatial vision tokens, temporal tokens and an MLP action head.
+
+Data flow for one image (section 3.2 of the paper)::
+
+    pixels -> vision tower E (frozen) -> (h x w patch grid, D_vision)        h = H / 14
+           + E_S(patch-centre points in the robot base frame), where the patch mask is True
+           -> pixel shuffle (2 x 2 -> 1) -> projector P -> spatial vision tokens e^ST
+
+The LLM sees, per kept frame, an optional temporal token e^T = E_T(offset) followed by that
+frame's e^ST (section 3.3), then the instruction and a learned action query. A two-layer MLP on
+the query's last hidden state predicts [dx, dy, dz, droll, dpitch, dyaw, gripper logit] for each
+of ``chunk`` future steps, in normalised units (section 3.4).
+
+The wrapped backbone is transformers' ``InternVLModel`` (the body of
+``InternVLForConditionalGeneration``): vision tower, pixel shuffle, projector and language model.
+The language-model head is dropped, since the action head replaces it (136 M parameters saved on
+the 1B architecture).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from transformers import AutoModel, InternVLConfig
+
+from fourdvla.model.configuration import FourDVLAConfig
+from fourdvla.model.processor import FourDVLAInputs, FourDVLAProcessor
+from fourdvla.model.tokenizer import build_offline_tokenizer
+from fourdvla.normalize import ActionNormalizer
+
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+
+
+class SpatialEmbedding(nn.Module):
+    """E_S: a 3D point (metres, robot base frame) -> a vector of the vision tower's width.
+
+    Optional Fourier features sin/cos(w_i p) with w_i = pi 2^i / 2 rad/m (periods from 4 m down
+    to a few centimetres) precede a two-layer MLP. The last layer starts at zero, so adding the
+    embedding leaves a pretrained VLM unchanged at the start of training.
+    """
+
+    def __init__(self, out_dim: int, hidden: int, fourier_bands: int):
+        super().__init__()
+        self.fourier_bands = fourier_bands
+        self.mlp = nn.Sequential(
+            nn.Linear(3 + 6 * fourier_bands, hidden), nn.GELU(), nn.Linear(hidden, out_dim)
+        )
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        # Features in float32: bf16 would quantise metres to ~5 mm before the sines.
+        p = points.float()
+        feats = [p]
+        if self.fourier_bands:
+            bands = torch.arange(self.fourier_bands, dtype=torch.float32, device=p.device)
+            angles = (p[..., None] * (math.pi * 2.0**bands / 2.0)).flatten(-2)
+            feats += [angles.sin(), angles.cos()]
+        x = torch.cat(feats, dim=-1).to(self.mlp[0].weight.dtype)
+        return self.mlp(x)
+
+
+class TemporalEncoding(nn.Module):
+    """E_T: the temporal code of a frame, from its offset j = t - (frame index) or its step.
+
+    ``concat`` and ``additive`` use a learnable table over relative offsets 0 .. window - 1,
+    ``absolute`` a learnable table over episode steps, ``sinusoidal`` fixed sin/cos codes of the
+    relative offset.
+    """
+
+    def __init__(self, mode: str, dim: int, window: int, max_timestep: int):
+        super().__init__()
+        self.mode = mode
+        if mode == "sinusoidal":
+            position = torch.arange(window, dtype=torch.float32)[:, None]
+            rate = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(1e4) / dim))
+            table = torch.zeros(window, dim)
+            table[:, 0::2] = torch.sin(position * rate)
+            table[:, 1::2] = torch.cos(position * rate)[:, : dim // 2]
+            self.embedding = nn.Embedding.from_pretrained(table, freeze=True)
+        else:
+            self.embedding = nn.Embedding(max_timestep if mode == "absolute" else window, dim)
+            nn.init.normal_(self.embedding.weight, std=0.02)
+
+    def forward(self, offsets: torch.Tensor, timestep: torch.Tensor) -> torch.Tensor:
+        index = timestep - offsets if self.mode == "absolute" else offsets
+        return self.embedding(index.clamp(0, self.embedding.num_embeddings - 1))
+
+
+def action_loss(
+    prediction: torch.Tensor, target: torch.Tensor, lambda_d: float, eps: float
+) -> dict[str, torch.Tensor]:
+    """The paper's loss (section 3.4) on (..., 7) normalised actions, averaged over the batch.
+
+    L = ||dx^ - dx||_2 + ||dtheta^ - dtheta||_2 + BCE(g^, g) + lambda_d ||d(dx^) - d(dx)||_2 with
+    d(x) = x / (||x||_2 + eps). The norms are Euclidean norms (not squared), as printed.
+    ``prediction[..., 6]`` is the gripper logit; ``target[..., 6]`` is 0 (open) or 1 (closed).
+    """
+    prediction, target = prediction.float(), target.float()
+
+    def direction(x):
+        return x / (x.norm(dim=-1, keepdim=True) + eps)
+
+    terms = {
+        "translation": (prediction[..., :3] - target[..., :3]).norm(dim=-1).mean(),
+        "rotation": (prediction[..., 3:6] - target[..., 3:6]).norm(dim=-1).mean(),
+        "gripper": F.binary_cross_entropy_with_logits(prediction[..., 6], target[..., 6]),
+        "direction": (direction(prediction[..., :3]) - direction(target[..., :3]))
+        .norm(dim=-1)
+        .mean(),
+    }
+    terms["loss"] = (
+        terms["translation"] + terms["rotation"] + terms["gripper"] + lambda_d * terms["direction"]
+    )
+    return terms
+
+
+@dataclass
+class FourDVLAOutput:
+    """prediction: (B, chunk, 7) normalised [translation, rotation, gripper logit].
+    loss / losses: the total and each term, when targets were given."""
+
+    prediction: torch.Tensor
+    loss: torch.Tensor | None = None
+    losses: dict[str, torch.Tensor] | None = None
+
+
+class FourDVLA(nn.Module):
+    """The 4D-VLA policy network. Build with :meth:`from_preset`, :meth:`from_internvl` or
+    :meth:`from_pretrained`; ``self.processor`` carries its tokenizer and action statistics."""
+
+    def __init__(self, config: FourDVLAConfig, vlm: nn.Module, processor: FourDVLAProcessor):
+        super().__init__()
+        self.config = config
+        self.vlm = vlm
+        self.processor = processor
+        vision_dim = vlm.config.vision_config.hidden_size
+        text_dim = vlm.config.text_config.hidden_size
+        self.spatial_embedding = (
+            SpatialEmbedding(vision_dim, config.spatial_hidden, config.fourier_bands)
+            if config.spatial
+            else None
+        )
+        self.temporal_encoding = (
+            TemporalEncoding(config.temporal, text_dim, config.window, config.max_timestep)
+            if config.temporal != "none"
+            else None
+        )
+        self.action_query = nn.Parameter(torch.randn(text_dim) * 0.02)
+        self.action_head = nn.Sequential(
+            nn.Linear(text_dim, config.head_hidden),
+            nn.GELU(),
+            nn.Linear(config.head_hidden, config.chunk * 7),
+        )
+        dtype = next(vlm.parameters()).dtype
+        for module in (self.spatial_embedding, self.temporal_encoding, self.action_head):
+            if module is not None:
+                module.to(dtype)
+        self.action_query.data = self.action_query.data.to(dtype)
+        if config.freeze_vision:
+            self.vlm.vision_tower.requires_grad_(False)
+            self.vlm.vision_tower.eval()
+
+    # ----------------------------------------------------------------------------- construction
+
+    @classmethod
+    def from_preset(
+        cls,
+        name: str = "tiny",
+        dtype: torch.dtype = torch.float32,
+        normalizer: ActionNormalizer | None = None,
+        seed: int | None = 0,
+        **overrides,
+    ) -> FourDVLA:
+        """A random-init model of a preset architecture with the offline tokenizer.
+
+        Args:
+            name: "tiny" or a published architecture (see ``configuration.BACKBONES``).
+            dtype: parameter dtype (bf16 halves memory and is fast on recent CPUs and GPUs).
+            normalizer: action statistics to ship with the model.
+            seed: seeds the random init (None leaves the global RNG alone).
+            **overrides: FourDVLAConfig fields.
+        """
+        config = FourDVLAConfig.from_preset(name, **overrides)
+        tokenizer = build_offline_tokenizer()
+        text = config.internvl["text_config"]
+        if text["vocab_size"] < len(tokenizer):
+            text["vocab_size"] = len(tokenizer)
+        config.internvl["image_token_id"] = tokenizer.convert_tokens_to_ids("<IMG_CONTEXT>")
+        if seed is not None:
+            torch.manual_seed(seed)
+        vlm = AutoModel.from_config(InternVLConfig(**config.internvl), dtype=dtype)
+        return cls(config, vlm, FourDVLAProcessor(config, tokenizer, normalizer))
+
+    @classmethod
+    def from_internvl(
+        cls,
+        path: str | Path,
+        dtype: torch.dtype = torch.bfloat16,
+        normalizer: ActionNormalizer | None = None,
+        **overrides,
+    ) -> FourDVLA:
+        """Start from a local transformers-format InternVL checkpoint folder (the ``-hf`` repos)
+        with its own tokenizer. The new 4D parts are freshly initialised."""
+        from transformers import AutoTokenizer, InternVLForConditionalGeneration
+
+        path = Path(path)
+        if not (path / CONFIG_FILE).exists():
+            raise ValueError(f"path: {path} has no {CONFIG_FILE}; expected an InternVL checkpoint")
+        full = InternVLForConditionalGeneration.from_pretrained(path, dtype=dtype)
+        vlm = full.model
+        del full
+        config = FourDVLAConfig(internvl=vlm.config.to_dict(), backbone=str(path), **overrides)
+        tokenizer = AutoTokenizer.from_pretrained(path)
+        return cls(config, vlm, FourDVLAProcessor(config, tokenizer, normalizer))
+
+    def save_pretrained(self, directory: str | Path) -> None:
+        """Write config.json, model.safetensors, the tokenizer and action_stats.json."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        config = self.config.to_dict()
+        config["internvl"] = self.vlm.config.to_dict()
+        (directory / CONFIG_FILE).write_text(json.dumps(config, indent=2))
+        state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
+        save_file(state, directory / WEIGHTS_FILE, metadata={"format": "pt"})
+        self.processor.save_pretrained(directory)
+
+    @classmethod
+    def from_pretrained(
+        cls, directory: str | Path, dtype: torch.dtype | None = None, device=None
+    ) -> FourDVLA:
+        """Load a folder written by :meth:`save_pretrained` (safetensors only, never pickle)."""
+        from transformers.initialization import no_init_weights
+
+        directory = Path(directory)
+        missing = [f for f in (CONFIG_FILE, WEIGHTS_FILE) if not (directory / f).exists()]
+        if missing:
+            raise ValueError(f"checkpoint: {directory} is missing {', '.join(missing)}")
+        config = FourDVLAConfig.load(directory / CONFIG_FILE)
+        state = load_file(directory / WEIGHTS_FILE)
+        dtype = dtype or next(iter(state.values())).dtype
+        processor = FourDVLAProcessor.from_pretrained(directory, config)
+        with no_init_weights():  # every weight is overwritten below
+            vlm = AutoModel.from_config(InternVLConfig(**config.internvl), dtype=dtype)
+            model = cls(config, vlm, processor)
+        result = model.load_state_dict(state, strict=False)
+        if result.missing_keys or result.unexpected_keys:
+            raise ValueError(
+                f"checkpoint: weights do not match the config (missing {result.missing_keys[:5]},"
+                f" unexpected {result.unexpected_keys[:5]})"
+            )
+        return model.to(device=device, dtype=dtype)
+
+    # ----------------------------------------------------------------------------------- forward
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.config.freeze_vision:
+            self.vlm.vision_tower.eval()
+        return self
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.action_query.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.action_query.device
+
+    def encode_images(self, pixels: torch.Tensor) -> torch.Tensor:
+        """Vision-tower patch features (N, h * w, D_vision) of (N, 3, H, W) normalised images.
+
+        This is the part a streaming policy caches: with the tower frozen it depends only on the
+        image.
+        """
+        layer = self.vlm.config.vision_feature_layer
+        grad = torch.no_grad() if self.config.freeze_vision else nullcontext()
+        with grad:
+            out = self.vlm.vision_tower(
+                pixel_values=pixels.to(self.dtype), output_hidden_states=layer != -1
+            )
+            features = out.last_hidden_state if layer == -1 else out.hidden_states[layer]
+            if self.vlm.config.vision_feature_select_strategy == "default":
+                features = features[:, 1:]  # drop CLS
+        return features
+
+    def spatial_tokens(
+        self, features: torch.Tensor, points: torch.Tensor, mask: torch.Tensor
+    ) -> torch.Tensor:
+        """e^ST = P(E(I) + E_S(P_w)): (N, h * w, D_vision) features, (N, h, w, 3) points and
+        (N, h, w) mask -> (N, h * w / 4, D_text) tokens. Masked patches get no 3D embedding."""
+        n, h, w = mask.shape
+        if features.shape[1] != h * w:
+            raise ValueError(
+                f"features: {features.shape[1]} patches do not match the {h}x{w} point grid"
+            )
+        if self.spatial_embedding is not None:
+            embedding = self.spatial_embedding(points)
+            embedding = torch.where(mask[..., None], embedding, torch.zeros_like(embedding))
+            features = features + embedding.reshape(n, h * w, -1).to(features.dtype)
+        grid = features.reshape(n, h, w, -1)
+        grid = self.vlm.pixel_shuffle(grid, scale_factor=self.vlm.config.downsample_ratio)
+        return self.vlm.multi_modal_projector(grid.reshape(n, -1, grid.shape[-1]))
+
+    def _frame_blocks(self, tokens: torch.Tensor, offsets, timestep) -> list[torch.Tensor]:
+        """Attach temporal codes to each frame's tokens (N, T, D): concat or add."""
+        if self.temporal_encoding is None:
+            return list(tokens)
+        code = self.temporal_encoding(offsets, timestep).to(tokens.dtype)  # (N, D)
+        if self.config.temporal == "concat":
+            return list(torch.cat([code[:, None], tokens], dim=1))
+        return list(tokens + code[:, None])
+
+    def forward(self, inputs: FourDVLAInputs) -> FourDVLAOutput:
+        cfg = self.config
+        batch, views = inputs.current_pixels.shape[:2]
+        device = self.device
+
+        current = self.spatial_tokens(
+            self.encode_images(inputs.current_pixels.flatten(0, 1).to(device)),
+            inputs.current_points.flatten(0, 1).to(device),
+            inputs.current_point_mask.flatten(0, 1).to(device),
+        )
+        zeros = torch.zeros(batch * views, dtype=torch.long, device=device)
+        step = inputs.timestep.to(device)
+        current = self._frame_blocks(current, zeros, step.repeat_interleave(views))
+
+        valid = inputs.history_valid.to(device)
+        history: list[torch.Tensor] = []
+        if valid.any():
+            if inputs.history_features is not None:
+                features = inputs.history_features.to(device)[valid]
+            elif inputs.history_pixels is not None:
+                features = self.encode_images(inputs.history_pixels.to(device)[valid])
+            else:
+                raise ValueError("inputs: history frames without pixels or features")
+            tokens = self.spatial_tokens(
+                features,
+                inputs.history_points.to(device)[valid],
+                inputs.history_point_mask.to(device)[valid],
+            )
+            steps = step[:, None].expand_as(valid)[valid]
+            history = self._frame_blocks(tokens, inputs.history_offsets.to(device)[valid], steps)
+
+        # The visual stream in prompt order: each sample's current views, then its history.
+        per_sample = valid.sum(dim=1).tolist()
+        stream, h = [], 0
+        for b in range(batch):
+            stream += current[b * views : (b + 1) * views]
+            stream += history[h : h + per_sample[b]]
+            h += per_sample[b]
+        stream = torch.cat(stream, dim=0)
+
+        input_ids = inputs.input_ids.to(device)
+        embeds = self.vlm.get_input_embeddings()(input_ids)
+        slots = input_ids == self.processor.image_token_id
+        if int(slots.sum()) != stream.shape[0]:
+            raise ValueError(
+                f"input_ids: {int(slots.sum())} image placeholders for {stream.shape[0]} visual "
+                "tokens; build the prompt with processor.prompt_ids for the same frames"
+            )
+        embeds = embeds.masked_scatter(slots[..., None], stream.to(embeds.dtype))
+
+        query = self.action_query.to(embeds.dtype).expand(batch, 1, -1)
+        embeds = torch.cat([embeds, query], dim=1)
+        attention = torch.cat(
+            [inputs.attention_mask.to(device), torch.ones(batch, 1, dtype=torch.long, device=device)],
+            dim=1,
+        )
+        # Left padding: count positions from each sample's first real token.
+        positions = (attention.cumsum(dim=1) - 1).clamp(min=0)
+        hidden = self.vlm.language_model(
+            inputs_embeds=embeds, attention_mask=attention, position_ids=positions
+        ).last_hidden_state[:, -1]
+        prediction = self.action_head(hidden).view(batch, cfg.chunk, 7)
+
+        if inputs.actions is None:
+            return FourDVLAOutput(prediction=prediction)
+        losses = action_loss(
+            prediction, inputs.actions.to(device), cfg.lambda_d, cfg.direction_eps
+        )
+        return FourDVLAOutput(prediction=prediction, loss=losses["loss"], losses=losses)

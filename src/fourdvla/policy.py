@@ -1,0 +1,112 @@
+"""FourDVLAPolicy: closed-loop control with a 4D-VLA, one observation at a time.
+
+The policy keeps the last ``window`` frames of the episode. Each step it runs the configured
+sampler (memory bank sampling by default) over their phi features and feeds the current views
+plus the kept history frames to the model.
+
+With ``cache_history=True`` (the default) each frame's history inputs are computed once, when the
+frame arrives: its primary view is resized to the history resolution, encoded by the frozen
+vision tower, and its phi features stored; later steps reuse them, so a step encodes only the new
+frame. ``cache_history=False`` keeps the images and re-encodes every kept history frame at every
+step (the naive way); both give the same actions.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from fourdvla.model.modeling import FourDVLA
+from fourdvla.model.processor import Sample, ViewInputs
+from fourdvla.normalize import GRIPPER
+from fourdvla.observation import validate_observation
+from fourdvla.sampling import memory_bank_sample, thumbnail_phi, uniform_sample
+
+
+@dataclass
+class _Frame:
+    timestep: int
+    phi: np.ndarray
+    history: ViewInputs | None  # primary view at the history resolution (None if k = 1)
+
+
+class FourDVLAPolicy:
+    """Streams observations (the contract's dicts) into actions.
+
+    ``step`` returns a (7,) float32 action [dx, dy, dz, droll, dpitch, dyaw, gripper] in the
+    robot base frame and the units of the model's action statistics (gripper 0 open / 1 closed),
+    or (chunk, 7) when the model predicts a chunk. Without statistics the translation and rotation
+    stay in normalised units.
+    """
+
+    def __init__(self, model: FourDVLA, cache_history: bool = True):
+        self.model = model.eval()
+        self.config = model.config
+        self.processor = model.processor
+        self.cache_history = cache_history
+        self.last_offsets: list[int] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new episode: forget all frames."""
+        self._frames: deque[_Frame] = deque(maxlen=self.config.window)
+        self._timestep = 0
+        self.last_offsets = []
+
+    def _encode(self, view: ViewInputs) -> torch.Tensor:
+        pixels = view.pixels[None].to(self.model.device, self.model.dtype)
+        return self.model.encode_images(pixels)[0]
+
+    def _new_frame(self, camera: dict) -> _Frame:
+        cfg = self.config
+        history = None
+        phi = None
+        if cfg.num_frames > 1:
+            history = self.processor.view(camera, cfg.history_size)
+            if self.cache_history or cfg.phi == "vision":
+                features = self._encode(history)
+                if cfg.phi == "vision":
+                    phi = features.float().mean(dim=0).cpu().numpy()
+                if self.cache_history:
+                    history = ViewInputs(history.points, history.point_mask, features=features)
+        if phi is None:
+            phi = thumbnail_phi(camera["rgb"])
+        return _Frame(timestep=self._timestep, phi=phi, history=history)
+
+    def _select(self) -> list[int]:
+        k = self.config.num_frames
+        if self.config.sampler == "uniform":
+            return uniform_sample(len(self._frames), k)
+        return memory_bank_sample(np.stack([f.phi for f in self._frames]), k)
+
+    @torch.no_grad()
+    def step(self, observation: dict) -> np.ndarray:
+        cfg = self.config
+        obs = validate_observation(observation, cfg.views)
+        cameras = obs["cameras"]
+        current = [self.processor.view(cameras[name], cfg.current_size) for name in cfg.views]
+        self._frames.appendleft(self._new_frame(cameras[cfg.views[0]]))  # index j = offset j
+
+        offsets = self._select()
+        self.last_offsets = offsets
+        # Cached frames carry vision features; uncached ones carry pixels the model re-encodes.
+        history = [self._frames[j].history for j in offsets[1:]]
+        sample = Sample(
+            input_ids=self.processor.prompt_ids(obs["instruction"], len(history)),
+            current=current,
+            history=history,
+            history_offsets=offsets[1:],
+            timestep=self._timestep,
+        )
+        inputs = self.processor.collate([sample]).to(self.model.device, self.model.dtype)
+        prediction = self.model(inputs).prediction[0].float().cpu().numpy()
+        self._timestep += 1
+
+        actions = prediction.copy()
+        actions[:, GRIPPER] = (prediction[:, GRIPPER] > 0).astype(np.float32)  # sigmoid > 0.5
+        if self.processor.normalizer is not None:
+            actions = self.processor.normalizer.unnormalize(actions)
+        return actions[0] if cfg.chunk == 1 else actions
