@@ -31,7 +31,11 @@ def random_pose(rng) -> np.ndarray:
 def random_K(rng, height, width) -> np.ndarray:
     fx, fy = rng.uniform(50, 300, 2)
     return np.array(
-        [[fx, rng.uniform(-1, 1), rng.uniform(0, width)], [0, fy, rng.uniform(0, height)], [0, 0, 1]]
+        [
+            [fx, rng.uniform(-1, 1), rng.uniform(0, width)],
+            [0, fy, rng.uniform(0, height)],
+            [0, 0, 1],
+        ]
     )
 
 
@@ -120,7 +124,7 @@ def test_patch_points_mask_at_the_ninety_percent_boundary(patch, needed):
     """Fewer than 10% valid pixels (over 90% masked) -> no point; exactly enough -> a point."""
     depth = np.zeros((patch, 3 * patch), dtype=np.float32)
     flat_blocks = [depth[:, k * patch : (k + 1) * patch].reshape(-1) for k in range(3)]
-    for block, count in zip(flat_blocks, (needed - 1, needed, patch * patch)):
+    for block, count in zip(flat_blocks, (needed - 1, needed, patch * patch), strict=True):
         block[:count] = 1.0
     for k, block in enumerate(flat_blocks):
         depth[:, k * patch : (k + 1) * patch] = block.reshape(patch, patch)
@@ -172,7 +176,9 @@ def test_crop_keeps_geometry_consistent():
     K, pose = random_K(rng, 30, 40), random_pose(rng)
     crgb, cdepth, cK = crop_rgbd(rgb, depth, K, top=5, left=7, height=20, width=25)
     assert crgb.shape == (20, 25, 3) and cdepth.shape == (20, 25)
-    np.testing.assert_allclose(backproject(cdepth, cK, pose), backproject(depth, K, pose)[5:25, 7:32])
+    np.testing.assert_allclose(
+        backproject(cdepth, cK, pose), backproject(depth, K, pose)[5:25, 7:32]
+    )
     with pytest.raises(ValueError, match="outside"):
         crop_rgbd(rgb, depth, K, top=20, left=0, height=20, width=10)
 
@@ -182,7 +188,7 @@ def test_look_at_uses_opencv_axes():
     assert rigidity_error(pose) < 1e-12
     np.testing.assert_allclose(pose[:3, 2], np.array([-1.0, 0.0, -1.0]) / np.sqrt(2))  # z forward
     K = intrinsics_from_fov(100, 100, np.deg2rad(60))
-    uv, z = project(np.array([0.0, 0.0, 0.0]), K, pose)
+    uv, _ = project(np.array([0.0, 0.0, 0.0]), K, pose)
     np.testing.assert_allclose(uv, [50, 50])  # the target is at the image centre
     uv_up, _ = project(np.array([0.0, 0.0, 0.2]), K, pose)
     assert uv_up[1] < 50  # higher in the world is higher in the image (smaller v)
@@ -205,15 +211,22 @@ def test_change_robot_frame_matches_the_appendix_equations():
     rng = np.random.default_rng(5)
     q = Rotation.random(random_state=rng)
     qm, t = q.as_matrix(), rng.uniform(-0.5, 0.5, 3)
-    action = np.concatenate([rng.uniform(-0.05, 0.05, (4, 3)), rng.uniform(-0.3, 0.3, (4, 3)),
-                             rng.integers(0, 2, (4, 1))], axis=1)
+    action = np.concatenate(
+        [
+            rng.uniform(-0.05, 0.05, (4, 3)),
+            rng.uniform(-0.3, 0.3, (4, 3)),
+            rng.integers(0, 2, (4, 1)),
+        ],
+        axis=1,
+    )
     ee = np.concatenate([rng.uniform(-1, 1, (4, 3)), rng.uniform(-1, 1, (4, 3))], axis=1)
     cams = np.stack([random_pose(rng) for _ in range(4)])
     out = change_robot_frame(q, t, action=action, ee_pose=ee, cam_to_base=cams)
     for i in range(4):
         np.testing.assert_allclose(out.action[i, :3], qm @ action[i, :3], atol=1e-12)
-        np.testing.assert_allclose(psi(out.action[i, 3:6]), qm @ psi(action[i, 3:6]) @ qm.T,
-                                   atol=1e-10)
+        np.testing.assert_allclose(
+            psi(out.action[i, 3:6]), qm @ psi(action[i, 3:6]) @ qm.T, atol=1e-10
+        )
         assert out.action[i, 6] == action[i, 6]
         np.testing.assert_allclose(out.ee_pose[i, :3], qm @ ee[i, :3] + t, atol=1e-12)
         np.testing.assert_allclose(psi(out.ee_pose[i, 3:6]), qm @ psi(ee[i, 3:6]), atol=1e-10)

@@ -40,8 +40,9 @@ def test_bounds_q99_maps_to_unit_range_clips_and_round_trips():
     inside = np.all((a[:, :4] >= low[:4]) & (a[:, :4] <= high[:4]), axis=1)
     back = norm.unnormalize(y)
     np.testing.assert_allclose(back[inside, :4], a[inside, :4], atol=1e-6)
-    np.testing.assert_allclose(y[:, 0], np.clip(2 * (a[:, 0] - low[0]) / (high[0] - low[0]) - 1,
-                                                -1, 1), atol=1e-6)
+    np.testing.assert_allclose(
+        y[:, 0], np.clip(2 * (a[:, 0] - low[0]) / (high[0] - low[0]) - 1, -1, 1), atol=1e-6
+    )
 
 
 def test_tiny_ranges_are_guarded():

@@ -131,7 +131,11 @@ def patch_depth(depth, patch: int, valid=None):
     height, width = d.shape[-2:]
     if patch < 1 or height % patch or width % patch:
         raise ValueError(f"depth: size {height}x{width} is not a multiple of patch {patch}")
-    ok = valid_depth(d) if valid is None else torch.as_tensor(valid, dtype=torch.bool) & valid_depth(d)
+    ok = (
+        valid_depth(d)
+        if valid is None
+        else torch.as_tensor(valid, dtype=torch.bool) & valid_depth(d)
+    )
     blocks = (*d.shape[:-2], height // patch, patch, width // patch, patch)
     total = torch.where(ok, d, 0).reshape(blocks).sum(dim=(-3, -1))
     count = ok.reshape(blocks).sum(dim=(-3, -1))
@@ -234,7 +238,9 @@ def crop_rgbd(rgb, depth, K, top: int, left: int, height: int, width: int):
     """Crop an RGB-D view to the box with corner (top, left) and the given size, in pixels."""
     H, W = rgb.shape[-3:-1]
     if top < 0 or left < 0 or height < 1 or width < 1 or top + height > H or left + width > W:
-        raise ValueError(f"crop box ({top}, {left}, {height}, {width}) is outside the {H}x{W} image")
+        raise ValueError(
+            f"crop box ({top}, {left}, {height}, {width}) is outside the {H}x{W} image"
+        )
     rows, cols = slice(top, top + height), slice(left, left + width)
     return rgb[..., rows, cols, :], depth[..., rows, cols], crop_intrinsics(K, top, left)
 
@@ -289,9 +295,7 @@ class FrameChange:
     cam_to_base: np.ndarray | None = None
 
 
-def change_robot_frame(
-    q: Rotation, t, action=None, ee_pose=None, cam_to_base=None
-) -> FrameChange:
+def change_robot_frame(q: Rotation, t, action=None, ee_pose=None, cam_to_base=None) -> FrameChange:
     """The coordinate-system-chaos transforms of the paper's appendix (equation 6).
 
     The robot frame is rotated by ``q`` and translated by ``t`` (metres); a point p becomes

@@ -110,4 +110,4 @@ def uniform_sample(n: int, k: int) -> list[int]:
         return list(range(n))
     if k == 1:
         return [0]
-    return sorted({int(round(x)) for x in np.linspace(0, n - 1, k)})
+    return sorted({round(x) for x in np.linspace(0, n - 1, k)})

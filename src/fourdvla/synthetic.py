@@ -27,7 +27,7 @@ class Box:
 
 @dataclass(frozen=True)
 class SyntheticScene:
-    """A table plane with boxes. Pixels whose ray hits nothing within ``far`` metres have no depth."""
+    """A table plane with boxes; a pixel whose ray hits nothing within ``far`` m has no depth."""
 
     boxes: tuple[Box, ...] = (
         Box((0.55, 0.10, 0.04), (0.08, 0.08, 0.08), (200, 40, 40)),
@@ -102,7 +102,9 @@ def synthetic_episode(
         for name in views:
             if name == "wrist":
                 K = intrinsics_from_fov(height, width, np.deg2rad(75))
-                pose = look_at(gripper + [0, 0, 0.10], gripper + [0, 0, -1.0], up=(1.0, 0.0, 0.0))
+                pose = look_at(
+                    gripper + np.array([0, 0, 0.10]), gripper - np.array([0, 0, 1.0]), up=(1, 0, 0)
+                )
                 rgb, depth = scene.render(K, pose, height, width)  # the wrist sees past the gripper
             elif name in fixed:
                 K, pose = fixed[name]

@@ -171,7 +171,9 @@ class FourDVLAConfig:
         if self.chunk < 1:
             raise ValueError(f"chunk: must be >= 1, got {self.chunk}")
         if not 0.0 <= self.min_valid_fraction <= 1.0:
-            raise ValueError(f"min_valid_fraction: must be in [0, 1], got {self.min_valid_fraction}")
+            raise ValueError(
+                f"min_valid_fraction: must be in [0, 1], got {self.min_valid_fraction}"
+            )
 
     @property
     def patch_size(self) -> int:

@@ -247,18 +247,20 @@ class FourDVLA(nn.Module):
             raise ValueError(f"checkpoint: {directory} is missing {', '.join(missing)}")
         config = FourDVLAConfig.load(directory / CONFIG_FILE)
         state = load_file(directory / WEIGHTS_FILE)
-        dtype = dtype or next(iter(state.values())).dtype
+        dtype = dtype or state["action_query"].dtype
         processor = FourDVLAProcessor.from_pretrained(directory, config)
         with no_init_weights():  # every weight is overwritten below
             vlm = AutoModel.from_config(InternVLConfig(**config.internvl), dtype=dtype)
             model = cls(config, vlm, processor)
+        # Copies (and casts) into the parameters; buffers that transformers keeps in float32,
+        # such as the rotary frequencies, stay as they were built.
         result = model.load_state_dict(state, strict=False)
         if result.missing_keys or result.unexpected_keys:
             raise ValueError(
                 f"checkpoint: weights do not match the config (missing {result.missing_keys[:5]},"
                 f" unexpected {result.unexpected_keys[:5]})"
             )
-        return model.to(device=device, dtype=dtype)
+        return model.to(device=device)
 
     # ----------------------------------------------------------------------------------- forward
 
@@ -373,7 +375,10 @@ class FourDVLA(nn.Module):
         query = self.action_query.to(embeds.dtype).expand(batch, 1, -1)
         embeds = torch.cat([embeds, query], dim=1)
         attention = torch.cat(
-            [inputs.attention_mask.to(device), torch.ones(batch, 1, dtype=torch.long, device=device)],
+            [
+                inputs.attention_mask.to(device),
+                torch.ones(batch, 1, dtype=torch.long, device=device),
+            ],
             dim=1,
         )
         # Left padding: count positions from each sample's first real token.
@@ -385,7 +390,5 @@ class FourDVLA(nn.Module):
 
         if inputs.actions is None:
             return FourDVLAOutput(prediction=prediction)
-        losses = action_loss(
-            prediction, inputs.actions.to(device), cfg.lambda_d, cfg.direction_eps
-        )
+        losses = action_loss(prediction, inputs.actions.to(device), cfg.lambda_d, cfg.direction_eps)
         return FourDVLAOutput(prediction=prediction, loss=losses["loss"], losses=losses)

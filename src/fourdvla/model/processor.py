@@ -106,7 +106,11 @@ class FourDVLAInputs:
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, torch.Tensor):
-                cast = dtype if f.name in ("current_pixels", "history_pixels", "history_features") else None
+                cast = (
+                    dtype
+                    if f.name in ("current_pixels", "history_pixels", "history_features")
+                    else None
+                )
                 value = value.to(device=device, dtype=cast)
             moved[f.name] = value
         return FourDVLAInputs(**moved)
@@ -154,7 +158,7 @@ def collate(samples: list[Sample], pad_token_id: int) -> FourDVLAInputs:
     for b, s in enumerate(samples):
         if len(s.history_offsets) != len(s.history):
             raise ValueError("history_offsets: one offset per history frame")
-        for i, (view, offset) in enumerate(zip(s.history, s.history_offsets)):
+        for i, (view, offset) in enumerate(zip(s.history, s.history_offsets, strict=True)):
             points[b, i] = view.points
             point_mask[b, i] = view.point_mask
             images[b, i] = view.features if use_features else view.pixels
@@ -184,7 +188,9 @@ def collate(samples: list[Sample], pad_token_id: int) -> FourDVLAInputs:
 class FourDVLAProcessor:
     """Preprocessing, prompt building and action normalisation for one model configuration."""
 
-    def __init__(self, config: FourDVLAConfig, tokenizer, normalizer: ActionNormalizer | None = None):
+    def __init__(
+        self, config: FourDVLAConfig, tokenizer, normalizer: ActionNormalizer | None = None
+    ):
         self.config = config
         self.tokenizer = tokenizer
         self.normalizer = normalizer
