@@ -1,0 +1,47 @@
+import json
+import shutil
+import subprocess
+import sys
+
+from fourdvla.cli import main
+
+
+def test_smoke_run_prints_actions_and_timings(tmp_path, capsys):
+    out = tmp_path / "smoke.json"
+    code = main(
+        [
+            "smoke",
+            "--steps",
+            "3",
+            "--window",
+            "4",
+            "--num-frames",
+            "3",
+            "--height",
+            "64",
+            "--width",
+            "80",
+            "--json",
+            str(out),
+        ]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "median step" in printed and "history offsets" in printed
+    result = json.loads(out.read_text())
+    assert len(result["actions"]) == 3 and all(len(a) == 7 for a in result["actions"])
+    assert result["median_step_ms"] > 0
+
+
+def test_bad_arguments_are_clear_errors(capsys):
+    assert main(["smoke", "--preset", "internvl9", "--steps", "1"]) == 2
+    assert "preset: unknown 'internvl9'" in capsys.readouterr().err
+    assert main(["smoke", "--views", "agentview,side", "--steps", "1"]) == 2
+    assert "unknown synthetic camera 'side'" in capsys.readouterr().err
+
+
+def test_console_entry_point_is_installed():
+    exe = shutil.which("fourdvla") or shutil.which("fourdvla", path=str(sys.prefix) + "/bin")
+    assert exe, "the fourdvla command is not installed"
+    result = subprocess.run([exe, "--help"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and "smoke" in result.stdout
