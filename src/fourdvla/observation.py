@@ -42,6 +42,15 @@ def _array(value, field: str) -> np.ndarray:
     return value
 
 
+def _finite_matrix(value, field: str, shape: tuple[int, int]) -> np.ndarray:
+    matrix = _array(value, field)
+    if matrix.shape != shape:
+        raise ValueError(f"{field}: must have shape {shape}, got {matrix.shape}")
+    if not np.issubdtype(matrix.dtype, np.number) or not np.isfinite(matrix).all():
+        raise ValueError(f"{field}: must be finite numbers")
+    return matrix.astype(np.float64)
+
+
 def validate_camera(camera, name: str) -> dict[str, np.ndarray]:
     """Check one camera entry of the contract; return it with numpy arrays (depth as float32)."""
     where = f"cameras[{name!r}]"
@@ -71,24 +80,14 @@ def validate_camera(camera, name: str) -> dict[str, np.ndarray]:
             f"{where}['depth']: size {depth.shape} differs from rgb size {rgb.shape[:2]}"
         )
 
-    K = _array(camera["K"], f"{where}['K']")
-    if K.shape != (3, 3):
-        raise ValueError(f"{where}['K']: must have shape (3, 3), got {K.shape}")
-    if not np.issubdtype(K.dtype, np.number) or not np.isfinite(K).all():
-        raise ValueError(f"{where}['K']: must be finite numbers")
-    K = K.astype(np.float64)
+    K = _finite_matrix(camera["K"], f"{where}['K']", (3, 3))
     if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise ValueError(
             f"{where}['K']: not a pinhole intrinsics matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"
             " with fx, fy > 0 (singular or malformed)"
         )
 
-    pose = _array(camera["cam_to_base"], f"{where}['cam_to_base']")
-    if pose.shape != (4, 4):
-        raise ValueError(f"{where}['cam_to_base']: must have shape (4, 4), got {pose.shape}")
-    if not np.issubdtype(pose.dtype, np.number) or not np.isfinite(pose).all():
-        raise ValueError(f"{where}['cam_to_base']: must be finite numbers")
-    pose = pose.astype(np.float64)
+    pose = _finite_matrix(camera["cam_to_base"], f"{where}['cam_to_base']", (4, 4))
     error = rigidity_error(pose)
     if error > RIGID_TOLERANCE:
         raise ValueError(
