@@ -98,6 +98,21 @@ def test_vision_phi(episode):
     assert len(policy.last_offsets) == 3 and policy.last_offsets[0] == 0
 
 
+def test_custom_phi_is_used(episode):
+    seen = []
+
+    def brightness(rgb):
+        seen.append(rgb.shape)
+        return np.array([rgb.mean(), 1.0])
+
+    policy = FourDVLAPolicy(small_model(), phi=brightness)
+    for obs in episode[:5]:
+        policy.step(obs)
+    assert seen == [episode[0]["cameras"]["agentview"]["rgb"].shape] * 5
+    phis = np.stack([brightness(episode[4 - j]["cameras"]["agentview"]["rgb"]) for j in range(5)])
+    assert policy.last_offsets == memory_bank_sample(phis, 3)
+
+
 def test_actions_are_unnormalised_and_chunked(episode):
     rng = np.random.default_rng(0)
     raw = rng.normal(0, [0.01, 0.01, 0.01, 0.1, 0.1, 0.1, 1], (500, 7))

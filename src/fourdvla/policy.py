@@ -14,6 +14,7 @@ step (the naive way); both give the same actions.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,11 +43,23 @@ class FourDVLAPolicy:
     stay in normalised units.
     """
 
-    def __init__(self, model: FourDVLA, cache_history: bool = True):
+    def __init__(
+        self,
+        model: FourDVLA,
+        cache_history: bool = True,
+        phi: Callable[[np.ndarray], np.ndarray] | None = None,
+    ):
+        """Args:
+        model: the network (its processor carries the tokenizer and action statistics).
+        cache_history: compute each frame's history inputs once, on arrival.
+        phi: optional feature extractor for memory bank sampling, (H, W, 3) uint8 primary-view
+            image -> 1-D features; overrides ``config.phi`` (use the same phi in training).
+        """
         self.model = model.eval()
         self.config = model.config
         self.processor = model.processor
         self.cache_history = cache_history
+        self.phi = phi
         self.last_offsets: list[int] = []
         self.reset()
 
@@ -64,16 +77,17 @@ class FourDVLAPolicy:
         cfg = self.config
         history = None
         phi = None
+        vision_phi = self.phi is None and cfg.phi == "vision"
         if cfg.num_frames > 1:
             history = self.processor.view(camera, cfg.history_size)
-            if self.cache_history or cfg.phi == "vision":
+            if self.cache_history or vision_phi:
                 features = self._encode(history)
-                if cfg.phi == "vision":
+                if vision_phi:
                     phi = features.float().mean(dim=0).cpu().numpy()
                 if self.cache_history:
                     history = ViewInputs(history.points, history.point_mask, features=features)
         if phi is None:
-            phi = thumbnail_phi(camera["rgb"])
+            phi = (self.phi or thumbnail_phi)(camera["rgb"])
         return _Frame(timestep=self._timestep, phi=phi, history=history)
 
     def _select(self) -> list[int]:
