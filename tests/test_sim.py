@@ -200,7 +200,8 @@ def test_hard_reset_keeps_added_cameras():
     env.close()
 
 
-def test_record_replays_actions_into_an_episode_file(tmp_path):
+def test_record_replays_actions_into_the_episode_store(tmp_path):
+    from fourdvla.data.store import EpisodeStore
     from fourdvla.sim.record import RecordJob, record
 
     actions = np.zeros((6, 7), dtype=np.float32)
@@ -219,15 +220,19 @@ def test_record_replays_actions_into_an_episode_file(tmp_path):
     )
     summary = record(job)
     assert not summary["skipped"] and summary["steps"] == 6
-    assert not list(tmp_path.glob("*.partial"))
-    with h5py.File(job.path) as f:
-        assert f.attrs["instruction"].startswith("pick up the black bowl")
-        np.testing.assert_array_equal(f["actions"][:], actions)
-        assert f["cameras/agentview/rgb"].shape == (6, 64, 80, 3)
-        assert f["cameras/mv_045/depth"].shape == (6, 64, 80)
-        states, depth = f["states"][:], f["cameras/mv_045/depth"][:]
-        cam_to_base = f["cameras/agentview/cam_to_base"][:]
-        xml = f["model_xml"][()].decode()
+    store = EpisodeStore(tmp_path)
+    assert store.names() == ["libero_spatial_task00_init04"]
+    assert not list(tmp_path.rglob("*.partial"))
+    with store.open(job.name) as episode:
+        assert episode.instruction.startswith("pick up the black bowl")
+        assert episode.metadata["init_state"] == 4 and episode.metadata["source"] == "replay"
+        np.testing.assert_array_equal(episode.actions, actions)
+        np.testing.assert_allclose(episode.timestamps, np.arange(6) / 20)
+        assert episode.cameras == ["agentview", "mv_045"]
+        assert episode.image_size("mv_045") == (64, 80)
+        frame = episode.frame("mv_045", 5)
+        agentview = episode.frame("agentview", 5)
+        states, xml = episode.extra("states"), episode.extra("model_xml").decode()
     # A fresh render of a recorded state, in the recorded scene, gives the recorded frame.
     env = LiberoEnv(
         "libero_spatial",
@@ -240,8 +245,11 @@ def test_record_replays_actions_into_an_episode_file(tmp_path):
     )
     env.load_model_xml(xml)
     env.set_state(states[5])
-    # The XML keeps 6 significant digits of the fixtures' placement: within a millimetre.
-    np.testing.assert_allclose(env.camera("mv_045")["depth"], depth[5], atol=1e-3)
-    np.testing.assert_allclose(env.camera("agentview")["cam_to_base"], cam_to_base[5], atol=1e-6)
+    # Depth is stored in millimetres, and the XML keeps 6 significant digits of the fixtures'
+    # placement: within a couple of millimetres.
+    np.testing.assert_allclose(env.camera("mv_045")["depth"], frame["depth"], atol=2e-3)
+    np.testing.assert_allclose(
+        env.camera("agentview")["cam_to_base"], agentview["cam_to_base"], atol=1e-6
+    )
     env.close()
     assert record(job)["skipped"]  # a re-run skips what is done

@@ -140,11 +140,11 @@ def _sim_record(args: argparse.Namespace) -> int:
     """Record scripted-expert (or replayed) episodes with calibrated RGB-D."""
     from pathlib import Path
 
-    import h5py
-
+    from fourdvla.data.store import EpisodeStore
     from fourdvla.sim.record import RecordJob, record_all
 
     cameras = tuple(c for c in args.cameras.split(",") if c)
+    replay = EpisodeStore(args.replay) if args.replay else None
     jobs = []
     for task in parse_indices(args.tasks):
         for init_state in parse_indices(args.init_states):
@@ -160,11 +160,10 @@ def _sim_record(args: argparse.Namespace) -> int:
                 seed=args.seed,
             )
             if args.replay:
-                source = Path(args.replay) / job.path.name
-                if not source.exists():
-                    raise ValueError(f"replay: no episode {source}")
-                with h5py.File(source) as f:
-                    job = RecordJob(**{**job.__dict__, "actions": f["actions"][:]})
+                if job.name not in replay:
+                    raise ValueError(f"replay: {args.replay} has no episode {job.name}")
+                with replay.open(job.name) as reader:
+                    job = RecordJob(**{**job.__dict__, "actions": reader.actions})
             jobs.append(job)
     results = record_all(jobs, workers=args.workers)
     recorded = [r for r in results if "success" in r]
@@ -176,10 +175,68 @@ def _sim_record(args: argparse.Namespace) -> int:
         f"already present, {len(errors)} failed"
     )
     for r in errors:
-        print(f"  {r['path']}: {r['error']}")
+        print(f"  {r['name']}: {r['error']}")
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "record_report.json").write_text(json.dumps(results, indent=2))
     return 1 if errors else 0
+
+
+def _data_info(args: argparse.Namespace) -> int:
+    """Summarise an episode store."""
+    from fourdvla.data.store import EpisodeStore
+
+    info = EpisodeStore(args.path).info()
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(
+        f"store {info['root']}: {info['episodes']} episodes, {info['steps']} steps, "
+        f"{info['bytes'] / 1e6:.1f} MB on disk"
+    )
+    for camera, sizes in info["cameras"].items():
+        print(f"  camera {camera}: " + ", ".join(f"{h}x{w}" for h, w in sizes))
+    if "actions" in info:
+        names = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+        print(f"  {'action':<8} {'min':>9} {'q01':>9} {'q99':>9} {'max':>9}")
+        a = info["actions"]
+        for i, name in enumerate(names):
+            print(
+                f"  {name:<8} {a['min'][i]:>9.4f} {a['q01'][i]:>9.4f} {a['q99'][i]:>9.4f} "
+                f"{a['max'][i]:>9.4f}"
+            )
+    return 0
+
+
+def _data_libero_render(args: argparse.Namespace) -> int:
+    """Re-render LIBERO demo files with depth and calibration into an episode store."""
+    from pathlib import Path
+
+    from fourdvla.data.libero import convert
+
+    paths = []
+    for item in args.files:
+        p = Path(item)
+        paths += sorted(p.glob("*.hdf5")) if p.is_dir() else [p]
+    if not paths:
+        raise ValueError("files: no LIBERO demo files given")
+    report = convert(
+        paths,
+        args.out,
+        cameras=tuple(c for c in args.cameras.split(",") if c),
+        rig=_rig_azimuths(args.rig),
+        height=args.height,
+        width=args.width,
+        workers=args.workers,
+        keep_failed=args.keep_failed,
+    )
+    print(
+        f"written {report['written']} episodes, {report['present']} already present, "
+        f"dropped {report['dropped']} demos; removed {report['noops_removed']} no-op steps"
+    )
+    for reason, count in report["drop_reasons"].items():
+        print(f"  dropped {count}: {reason}")
+    (Path(args.out) / "libero_render_report.json").write_text(json.dumps(report, indent=2))
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -224,9 +281,33 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--width", type=int, default=128)
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--workers", type=int, default=1)
-    rec.add_argument("--replay", help="folder of recorded episodes whose actions to replay")
-    rec.add_argument("--out", default="outputs/episodes")
+    rec.add_argument("--replay", help="episode store whose episodes' actions to replay")
+    rec.add_argument("--out", default="outputs/episodes", help="episode store to write into")
     rec.set_defaults(run=_sim_record)
+
+    data = commands.add_parser("data", help="episode stores and conversions")
+    data_commands = data.add_subparsers(dest="data_command", required=True)
+    info = data_commands.add_parser("info", help="summarise an episode store")
+    info.add_argument("path")
+    info.add_argument("--json", action="store_true", help="print the summary as JSON")
+    info.set_defaults(run=_data_info)
+
+    render = data_commands.add_parser(
+        "libero-render", help="re-render LIBERO demo HDF5 files with RGB-D and calibration"
+    )
+    render.add_argument("files", nargs="+", help="demo .hdf5 files or folders of them")
+    render.add_argument("--out", required=True, help="episode store to write into")
+    render.add_argument("--cameras", default="agentview,robot0_eye_in_hand")
+    render.add_argument(
+        "--rig", default="none", help="MV-Bench views to add: none, train, test, all or azimuths"
+    )
+    render.add_argument("--height", type=int, default=128)
+    render.add_argument("--width", type=int, default=128)
+    render.add_argument("--workers", type=int, default=1)
+    render.add_argument(
+        "--keep-failed", action="store_true", help="keep demos whose replay fails the task"
+    )
+    render.set_defaults(run=_data_libero_render)
     return parser
 
 
@@ -235,7 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.run(args)
     except ValueError as exc:
-        name = " ".join(filter(None, [args.command, getattr(args, "sim_command", None)]))
+        sub = getattr(args, "sim_command", None) or getattr(args, "data_command", None)
+        name = " ".join(filter(None, [args.command, sub]))
         print(f"fourdvla {name}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -98,25 +99,59 @@ def suite_tasks(suite: str) -> list[str]:
     return [bench.get_task(i).language for i in range(bench.get_num_tasks())]
 
 
+def _camera_element(spec: CameraSpec):
+    import xml.etree.ElementTree as ET
+
+    pos, quat = spec.mujoco_pose()
+    return ET.Element(
+        "camera",
+        name=spec.name,
+        mode="fixed",
+        pos=" ".join(f"{v:.6f}" for v in pos),
+        quat=" ".join(f"{v:.8f}" for v in quat),
+        fovy=f"{spec.fovy:.4f}",
+    )
+
+
+def _localise_model_xml(xml: str, cameras: Sequence[CameraSpec]) -> str:
+    """Point a recorded scene's mesh and texture files at this machine's robosuite and LIBERO
+    assets, and add the cameras it lacks."""
+    import xml.etree.ElementTree as ET
+
+    import robosuite
+    from libero.libero import get_libero_path
+
+    roots = {
+        "/robosuite/models/assets/": Path(robosuite.__file__).parent / "models" / "assets",
+        "/assets/": Path(get_libero_path("assets")),
+    }
+    tree = ET.fromstring(xml)
+    for element in tree.iter():
+        path = element.get("file")
+        if element.tag not in ("mesh", "texture", "hfield", "skin") or not path:
+            continue
+        if Path(path).exists():
+            continue
+        for marker, root in roots.items():
+            if marker in path:
+                element.set("file", str(root / path.rsplit(marker, 1)[1]))
+                break
+    worldbody = tree.find("worldbody")
+    present = {c.get("name") for c in tree.iter("camera")}
+    for spec in cameras:
+        if spec.name not in present:
+            worldbody.append(_camera_element(spec))
+    return ET.tostring(tree, encoding="unicode")
+
+
 def _with_cameras(env_class, cameras: Sequence[CameraSpec]):
     """Subclass a LIBERO env so its model gets ``cameras`` at every (hard) reset."""
-    import xml.etree.ElementTree as ET
 
     class WithCameras(env_class):
         def _load_model(self):
             super()._load_model()
             for spec in cameras:
-                pos, quat = spec.mujoco_pose()
-                self.model.worldbody.append(
-                    ET.Element(
-                        "camera",
-                        name=spec.name,
-                        mode="fixed",
-                        pos=" ".join(f"{v:.6f}" for v in pos),
-                        quat=" ".join(f"{v:.8f}" for v in quat),
-                        fovy=f"{spec.fovy:.4f}",
-                    )
-                )
+                self.model.worldbody.append(_camera_element(spec))
 
     # LIBERO checks that the class name is the BDDL problem name.
     WithCameras.__name__ = WithCameras.__qualname__ = env_class.__name__
@@ -345,9 +380,15 @@ class LiberoEnv:
         return self.sim.model.get_xml()
 
     def load_model_xml(self, xml: str) -> None:
-        """Rebuild the simulation from ``model_xml()`` output, to re-render recorded states of
-        that exact scene (use ``hard_reset=False``: a hard reset would re-sample the scene)."""
-        self.raw.reset_from_xml_string(xml)
+        """Rebuild the simulation from a recorded scene (``model_xml()`` output, or the
+        ``model_file`` of a LIBERO demo), to re-render its states exactly.
+
+        Asset paths recorded on another machine are mapped to this installation's, and the
+        ``extra_cameras`` are added when the XML lacks them. Use ``hard_reset=False``: a hard
+        reset would re-sample the scene.
+        """
+        self.raw.reset_from_xml_string(_localise_model_xml(xml, self.extra_cameras))
+        self._place_extra_cameras()
         self.sim.forward()
 
     def close(self) -> None:

@@ -1,36 +1,22 @@
-"""Record LIBERO episodes (scripted expert or replayed actions) as calibrated RGB-D HDF5 files.
+"""Record LIBERO episodes (scripted expert or replayed actions) into an episode store.
 
 An episode is first rolled out without rendering, keeping the simulator state before each
 action; the requested cameras are then rendered by replaying those states. Physics is about 16 ms
 a step and each camera render about 100 ms, so this never renders a frame that is not kept.
 
-Layout of one episode file (``docs/sim-episodes.md`` has the full description)::
-
-    /actions                    (T, 7) float32   project actions (base frame, gripper 0 / 1)
-    /states                     (T, S) float64   simulator state before each action
-    /proprio                    (T, 8) float32   eef position, Euler xyz (base frame), fingers
-    /cameras/<name>/rgb         (T, H, W, 3) uint8, gzip
-    /cameras/<name>/depth       (T, H, W) float32 metres, 0 = missing, gzip (lossless)
-    /cameras/<name>/K           (T, 3, 3) float64
-    /cameras/<name>/cam_to_base (T, 4, 4) float64
-    /model_xml                  the compiled scene, to re-render the states exactly
-    attributes: format, instruction, suite, task, init_state, seed, success, steps, source,
-                cameras, control_hz
-
-Files are written to ``<name>.h5.partial`` and renamed when complete, so a reader never takes an
-interrupted episode for a whole one, and a re-run skips the episodes already there.
+Episodes go into a ``fourdvla.data.EpisodeStore`` (``docs/data-format.md``), named
+``<suite>_task<kk>_init<ss>``, with the simulator states and the compiled scene (``model_xml``) as
+extras so any frame can be rendered again exactly. Writes are atomic and a re-run skips the
+episodes already in the store.
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-FORMAT = "fourdvla.sim.episode/1"
 CONTROL_HZ = 20
 
 
@@ -40,9 +26,10 @@ class RecordJob:
 
     Attributes:
         suite / task / init_state / seed: which LIBERO episode.
+        out: the episode store's folder (created if needed).
         cameras: camera names to render; rig: MV-Bench azimuths to add as cameras ``mv_<az>``.
         height / width: image size in pixels.
-        out: output folder; actions: (T, 7) project actions to replay instead of the expert.
+        actions: (T, 7) project actions to replay instead of running the expert.
     """
 
     suite: str
@@ -57,8 +44,8 @@ class RecordJob:
     actions: np.ndarray | None = field(default=None, compare=False)
 
     @property
-    def path(self) -> Path:
-        return Path(self.out) / f"{self.suite}_task{self.task:02d}_init{self.init_state:02d}.h5"
+    def name(self) -> str:
+        return f"{self.suite}_task{self.task:02d}_init{self.init_state:02d}"
 
 
 def rollout(env, job: RecordJob) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -104,38 +91,15 @@ def render_states(env, states: np.ndarray) -> tuple[dict[str, dict[str, np.ndarr
     return stacked, np.stack(proprio)
 
 
-def write_episode(path: Path, attrs: dict, arrays: dict, cameras: dict) -> None:
-    """Write one episode atomically (``.partial`` then rename)."""
-    import h5py
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(path.name + ".partial")
-    with h5py.File(partial, "w") as f:
-        for key, value in attrs.items():
-            f.attrs[key] = value
-        for key, value in arrays.items():
-            f.create_dataset(key, data=value)
-        for name, parts in cameras.items():
-            group = f.create_group(f"cameras/{name}")
-            for key, value in parts.items():
-                image = key in ("rgb", "depth")
-                group.create_dataset(
-                    key,
-                    data=value,
-                    chunks=(1, *value.shape[1:]) if image else None,
-                    compression="gzip" if image else None,
-                    compression_opts=4 if image else None,
-                )
-    os.replace(partial, path)
-
-
-def record(job: RecordJob, env=None) -> dict:
-    """Record one episode (skipped if its file exists). Returns a summary dict."""
+def record(job: RecordJob, env=None, store=None) -> dict:
+    """Record one episode (skipped if the store has it). Returns a summary dict."""
+    from fourdvla.data.store import Episode, EpisodeStore
     from fourdvla.sim.env import LiberoEnv
     from fourdvla.sim.rig import LIBERO_TABLETOP_RIG
 
-    if job.path.exists():
-        return {"path": str(job.path), "skipped": True}
+    store = store or EpisodeStore(job.out, create=True)
+    if job.name in store:
+        return {"name": job.name, "skipped": True}
     rig = LIBERO_TABLETOP_RIG.cameras(job.rig) if job.rig else []
     cameras = tuple(job.cameras) + tuple(spec.name for spec in rig)
     if env is None:
@@ -150,45 +114,45 @@ def record(job: RecordJob, env=None) -> dict:
         )
     states, actions, success = rollout(env, job)
     frames, proprio = render_states(env, states)
-    attrs = {
-        "format": FORMAT,
-        "instruction": env.instruction,
+    metadata = {
+        "source": "replay" if job.actions is not None else "fourdvla.sim.expert",
+        "simulator": "LIBERO (robosuite 1.4, MuJoCo)",
+        "robot": "franka_panda",
         "suite": job.suite,
         "task": job.task,
         "init_state": job.init_state,
         "seed": job.seed,
         "success": bool(success),
-        "steps": len(actions),
-        "source": "replay" if job.actions is not None else "fourdvla.sim.expert",
-        "cameras": list(cameras),
         "control_hz": CONTROL_HZ,
+        "action_units": "LIBERO OSC_POSE controller units",
+        "image_orientation": "vertical flip of MuJoCo's render (geometrically correct)",
     }
-    arrays = {
-        "actions": actions,
-        "states": states,
-        "proprio": proprio,
-        "model_xml": np.bytes_(env.model_xml()),
-    }
-    write_episode(job.path, attrs, arrays, frames)
-    return {
-        "path": str(job.path),
-        "skipped": False,
-        "success": bool(success),
-        "steps": len(actions),
-    }
+    episode = Episode(
+        instruction=env.instruction,
+        actions=actions,
+        cameras=frames,
+        timestamps=np.arange(len(actions)) / CONTROL_HZ,
+        proprio=proprio,
+        metadata=metadata,
+        extras={"states": states, "model_xml": np.bytes_(env.model_xml())},
+    )
+    store.write(job.name, episode)
+    return {"name": job.name, "skipped": False, "success": bool(success), "steps": len(actions)}
 
 
 def _worker(jobs: Sequence[RecordJob], queue) -> None:
     """Record jobs in this process, reusing one env per task (created here: EGL contexts do not
     survive a fork)."""
+    from fourdvla.data.store import EpisodeStore
     from fourdvla.sim.env import LiberoEnv
     from fourdvla.sim.rig import LIBERO_TABLETOP_RIG
 
-    env, key = None, None
+    env, key, store = None, None, None
     for job in jobs:
         try:
-            if job.path.exists():
-                queue.put({"path": str(job.path), "skipped": True})
+            store = store or EpisodeStore(job.out, create=True)
+            if job.name in store:
+                queue.put({"name": job.name, "skipped": True})
                 continue
             if key != (job.suite, job.task):
                 if env is not None:
@@ -204,9 +168,9 @@ def _worker(jobs: Sequence[RecordJob], queue) -> None:
                     hard_reset=False,
                 )
                 key = (job.suite, job.task)
-            queue.put(record(job, env))
+            queue.put(record(job, env, store))
         except Exception as exc:  # noqa: BLE001 - one bad episode must not stop the others
-            queue.put({"path": str(job.path), "error": f"{type(exc).__name__}: {exc}"})
+            queue.put({"name": job.name, "error": f"{type(exc).__name__}: {exc}"})
 
 
 def record_all(jobs: Sequence[RecordJob], workers: int = 1, progress: bool = True) -> list[dict]:
@@ -216,7 +180,11 @@ def record_all(jobs: Sequence[RecordJob], workers: int = 1, progress: bool = Tru
 
     from tqdm import tqdm
 
+    from fourdvla.data.store import EpisodeStore
+
     jobs = list(jobs)
+    for root in {job.out for job in jobs}:  # create each store once, before the workers race
+        EpisodeStore(root, create=True)
     context = mp.get_context("spawn")
     queue = context.Queue()
     shards = [jobs[i::workers] for i in range(workers)]
@@ -232,11 +200,11 @@ def record_all(jobs: Sequence[RecordJob], workers: int = 1, progress: bool = Tru
                 if any(p.is_alive() for p in procs):
                     continue
                 # A worker died without reporting (a crash in the simulator): say which.
-                reported = {r["path"] for r in results}
+                reported = {r["name"] for r in results}
                 results += [
-                    {"path": str(j.path), "error": "worker process died"}
+                    {"name": j.name, "error": "worker process died"}
                     for j in jobs
-                    if str(j.path) not in reported
+                    if j.name not in reported
                 ]
                 break
             results.append(result)

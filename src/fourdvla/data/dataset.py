@@ -1,0 +1,184 @@
+"""EpisodeDataset: training samples for FourDVLA from an episode store.
+
+One sample is one step t of one episode, in the model's input form (``fourdvla.model.Sample``):
+
+- the current frame of every configured view at the current resolution;
+- history frames of the primary view at the history resolution, the offsets chosen by the
+  model's sampler (memory bank sampling by default) over the window of frames t, t-1, ...,
+  t-n+1, on phi features cached in the store (computed once when each episode was written);
+- patch points and masks (from depth, K and cam_to_base), the offsets, the prompt;
+- the normalised action targets a_t .. a_{t+chunk-1} (the last action repeats past the end).
+
+Augmentation (training only): OpenVLA's random crop, a square-ratio crop covering ``crop_area``
+of the image at a random place, then resized to the model's resolution; K is shifted with the
+crop so the 3D points stay right. One crop box per camera per sample, shared by that camera's
+history frames.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from fourdvla.data.store import EpisodeError, EpisodeReader, EpisodeStore
+from fourdvla.geometry import crop_rgbd
+from fourdvla.model.processor import FourDVLAProcessor, Sample
+from fourdvla.normalize import ActionNormalizer
+from fourdvla.sampling import memory_bank_sample, uniform_sample
+
+MAX_OPEN_FILES = 64
+
+
+class EpisodeDataset(torch.utils.data.Dataset):
+    """Samples for ``processor.config`` from the episodes of ``store``.
+
+    Args:
+        store: an EpisodeStore or its folder.
+        processor: the model's processor (config, tokenizer); its normalizer is used unless
+            ``normalization`` is given.
+        normalization: "bounds_q99" (fine-tuning, statistics of this store) or "droid_scale"
+            (pretraining); None keeps the processor's normalizer (or bounds_q99 if it has none).
+        augment: random crops (training) or none (evaluation).
+        crop_area: fraction of the image area the random crop keeps.
+        episodes: names to use (default all); seed: seeds the augmentation.
+
+    Episodes that lack a configured view or fail to open are skipped and listed in
+    ``self.skipped`` as (name, reason).
+    """
+
+    def __init__(
+        self,
+        store: EpisodeStore | str,
+        processor: FourDVLAProcessor,
+        normalization: str | None = None,
+        augment: bool = False,
+        crop_area: float = 0.9,
+        episodes: Sequence[str] | None = None,
+        seed: int = 0,
+    ):
+        self.store = store if isinstance(store, EpisodeStore) else EpisodeStore(store)
+        self.processor = processor
+        self.config = processor.config
+        if not 0 < crop_area <= 1:
+            raise ValueError(f"crop_area: must be in (0, 1], got {crop_area}")
+        self.augment, self.crop_area, self.seed = augment, crop_area, seed
+        if normalization is not None or processor.normalizer is None:
+            mode = normalization or "bounds_q99"
+            stats = self.store.action_statistics() if mode == "bounds_q99" else None
+            self.normalizer = ActionNormalizer(mode, stats)
+        else:
+            self.normalizer = processor.normalizer
+
+        self.skipped: list[tuple[str, str]] = []
+        self.episodes: list[str] = []
+        for name in episodes if episodes is not None else self.store.names():
+            reason = self._check(name)
+            if reason:
+                self.skipped.append((name, reason))
+            else:
+                self.episodes.append(name)
+        lengths = [self.store.index[name]["steps"] for name in self.episodes]
+        self._offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        self._readers: OrderedDict[str, EpisodeReader] = OrderedDict()
+        self._phi: dict[str, np.ndarray] = {}
+        self._epoch = 0
+
+    def _check(self, name: str) -> str | None:
+        if name not in self.store:
+            return "not in the store"
+        missing = [v for v in self.config.views if v not in self.store.index[name]["cameras"]]
+        if missing:
+            return f"no camera {missing}"
+        try:
+            EpisodeReader(self.store.path(name)).close()  # validates lengths and fields
+        except EpisodeError as exc:
+            return str(exc)
+        return None
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def set_epoch(self, epoch: int) -> None:
+        """Change the augmentation's random draws per epoch (deterministic given the seed)."""
+        self._epoch = epoch
+
+    def locate(self, index: int) -> tuple[str, int]:
+        """Sample index -> (episode name, step)."""
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        episode = int(np.searchsorted(self._offsets, index, side="right") - 1)
+        return self.episodes[episode], int(index - self._offsets[episode])
+
+    def _reader(self, name: str) -> EpisodeReader:
+        # Opened lazily, so each DataLoader worker holds its own file handles.
+        if name in self._readers:
+            self._readers.move_to_end(name)
+            return self._readers[name]
+        if len(self._readers) >= MAX_OPEN_FILES:
+            _, oldest = self._readers.popitem(last=False)
+            oldest.close()
+        self._readers[name] = self.store.open(name)
+        return self._readers[name]
+
+    def history_offsets(self, name: str, t: int) -> list[int]:
+        """The kept offsets (0 first) for step t: the sampler over the window's cached phi."""
+        cfg = self.config
+        n = min(cfg.window, t + 1)
+        if cfg.sampler == "uniform":
+            return uniform_sample(n, cfg.num_frames)
+        key = f"{name}/{cfg.views[0]}"
+        if key not in self._phi:
+            self._phi[key] = self._reader(name).phi(cfg.views[0])
+        phi = self._phi[key]
+        return memory_bank_sample(phi[t - np.arange(n)], cfg.num_frames)
+
+    def _crop_box(self, rng: np.random.Generator, height: int, width: int):
+        side = math.sqrt(self.crop_area)
+        h, w = max(1, round(height * side)), max(1, round(width * side))
+        return int(rng.integers(0, height - h + 1)), int(rng.integers(0, width - w + 1)), h, w
+
+    def _view(self, frame: dict, size, box) -> object:
+        if box is not None:
+            rgb, depth, K = crop_rgbd(frame["rgb"], frame["depth"], frame["K"], *box)
+            frame = {**frame, "rgb": rgb, "depth": depth, "K": K}
+        return self.processor.view(frame, size)
+
+    def __getitem__(self, index: int) -> Sample:
+        cfg = self.config
+        name, t = self.locate(index)
+        reader = self._reader(name)
+        rng = np.random.default_rng([self.seed, self._epoch, index])
+        boxes = {
+            view: self._crop_box(rng, *reader.image_size(view)) if self.augment else None
+            for view in cfg.views
+        }
+        current = [self._view(reader.frame(v, t), cfg.current_size, boxes[v]) for v in cfg.views]
+        offsets = self.history_offsets(name, t) if cfg.num_frames > 1 else [0]
+        primary = cfg.views[0]
+        history = [
+            self._view(reader.frame(primary, t - j), cfg.history_size, boxes[primary])
+            for j in offsets[1:]
+        ]
+        steps = np.minimum(t + np.arange(cfg.chunk), len(reader) - 1)
+        actions = self.normalizer.normalize(reader.actions[steps])
+        return Sample(
+            input_ids=self.processor.prompt_ids(reader.instruction, len(history)),
+            current=current,
+            history=history,
+            history_offsets=offsets[1:],
+            timestep=t,
+            actions=torch.from_numpy(actions),
+        )
+
+    def collate(self, samples: list[Sample]):
+        return self.processor.collate(samples)
+
+    def __getstate__(self):
+        # Open files do not cross process boundaries; each worker reopens its own.
+        state = dict(self.__dict__)
+        state["_readers"] = OrderedDict()
+        return state

@@ -1,0 +1,379 @@
+"""The episode store: one HDF5 file per episode in a folder, with an index. See
+``docs/data-format.md`` for the layout and the reasons behind it.
+
+Writes are atomic: an episode is written to ``<name>.h5.partial`` and renamed when complete, and
+only then listed in ``index.jsonl``, so a reader never takes an interrupted episode for a whole
+one and a re-run of a conversion skips what is already there (``EpisodeStore.contains``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fourdvla.geometry import rigidity_error
+from fourdvla.sampling import thumbnail_phi
+
+EPISODE_FORMAT = "fourdvla.episode/1"
+STORE_FORMAT = "fourdvla.store/1"
+INDEX_FILE = "index.jsonl"
+STORE_FILE = "store.json"
+STATS_FILE = "action_stats.json"
+DEPTH_UNITS_PER_METRE = 1000  # depth is stored as uint16 millimetres: error <= 0.5 mm
+DEPTH_MAX = np.iinfo(np.uint16).max / DEPTH_UNITS_PER_METRE  # 65.535 m; beyond = missing
+
+
+class EpisodeError(ValueError):
+    """An episode that breaks the format; the message names the file and the field."""
+
+
+@dataclass
+class Episode:
+    """One episode in memory. T steps; every per-step array has T rows.
+
+    Attributes:
+        instruction: the language instruction.
+        actions: (T, 7) float32 project actions (base frame; gripper 0 open, 1 closed).
+        cameras: {name: {"rgb": (T, H, W, 3) uint8, "depth": (T, H, W) float32 metres
+            (0 = missing), "K": (T, 3, 3), "cam_to_base": (T, 4, 4)}}.
+        timestamps: (T,) float64 seconds from the episode start.
+        proprio: optional (T, D) float32 proprioception.
+        metadata: JSON-serialisable facts about the episode (source, robot, suite, task,
+            success, control_hz, ...).
+        extras: other per-episode arrays kept alongside (e.g. simulator "states", "model_xml").
+    """
+
+    instruction: str
+    actions: np.ndarray
+    cameras: dict[str, dict[str, np.ndarray]]
+    timestamps: np.ndarray
+    proprio: np.ndarray | None = None
+    metadata: dict = field(default_factory=dict)
+    extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def validate(self, where: str = "episode") -> None:
+        """Raise EpisodeError naming the field if anything is inconsistent."""
+        if not isinstance(self.instruction, str) or not self.instruction.strip():
+            raise EpisodeError(f"{where}: instruction must be a non-empty string")
+        actions = np.asarray(self.actions)
+        if actions.ndim != 2 or actions.shape[1] != 7 or len(actions) == 0:
+            raise EpisodeError(f"{where}: actions must have shape (T, 7), got {actions.shape}")
+        if not np.isfinite(actions).all():
+            raise EpisodeError(f"{where}: actions must be finite")
+        steps = len(actions)
+        per_step = {"timestamps": self.timestamps}
+        if self.proprio is not None:
+            per_step["proprio"] = self.proprio
+        for key, value in per_step.items():
+            if len(value) != steps:
+                raise EpisodeError(f"{where}: {key} has {len(value)} steps, actions {steps}")
+        if not self.cameras:
+            raise EpisodeError(f"{where}: no cameras")
+        for name, cam in self.cameras.items():
+            field_ = f"{where}: cameras/{name}"
+            for key in ("rgb", "depth", "K", "cam_to_base"):
+                if key not in cam:
+                    missing = "calibration" if key in ("K", "cam_to_base") else "frames"
+                    raise EpisodeError(f"{field_}/{key}: missing ({missing})")
+                if len(cam[key]) != steps:
+                    raise EpisodeError(
+                        f"{field_}/{key}: {len(cam[key])} steps, actions have {steps}"
+                    )
+            rgb, depth = np.asarray(cam["rgb"]), np.asarray(cam["depth"])
+            if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+                raise EpisodeError(f"{field_}/rgb: must be (T, H, W, 3) uint8, got {rgb.shape}")
+            if depth.shape != rgb.shape[:3]:
+                raise EpisodeError(
+                    f"{field_}/depth: shape {depth.shape} does not match rgb {rgb.shape[:3]}"
+                )
+            if np.asarray(cam["K"]).shape[1:] != (3, 3):
+                raise EpisodeError(f"{field_}/K: must be (T, 3, 3)")
+            poses = np.asarray(cam["cam_to_base"])
+            if poses.shape[1:] != (4, 4):
+                raise EpisodeError(f"{field_}/cam_to_base: must be (T, 4, 4)")
+            worst = max(rigidity_error(p) for p in poses[:: max(1, steps // 8)])
+            if worst > 1e-3:
+                raise EpisodeError(f"{field_}/cam_to_base: not rigid (error {worst:.2g})")
+
+
+def encode_depth(depth: np.ndarray) -> np.ndarray:
+    """Metres (0 / non-finite = missing) -> uint16 millimetres (0 = missing)."""
+    d = np.asarray(depth, dtype=np.float64)
+    ok = np.isfinite(d) & (d > 0) & (d < DEPTH_MAX)
+    return np.where(ok, np.round(d * DEPTH_UNITS_PER_METRE), 0).astype(np.uint16)
+
+
+def decode_depth(stored: np.ndarray) -> np.ndarray:
+    """uint16 millimetres -> float32 metres (0 = missing)."""
+    return (np.asarray(stored, dtype=np.float32) / DEPTH_UNITS_PER_METRE).astype(np.float32)
+
+
+class EpisodeReader:
+    """Random access into one stored episode (the file stays open; one reader per process)."""
+
+    def __init__(self, path: str | Path):
+        import h5py
+
+        self.path = Path(path)
+        try:
+            self._file = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise EpisodeError(f"{self.path}: not a readable HDF5 file ({exc})") from None
+        f = self._file
+        found = f.attrs.get("format")
+        if found != EPISODE_FORMAT:
+            f.close()
+            raise EpisodeError(f"{self.path}: not a fourdvla episode (format {found!r})")
+        try:
+            self.instruction = str(f.attrs["instruction"])
+            self.metadata = json.loads(f.attrs["metadata"])
+            self.actions = f["actions"][:]
+            self.timestamps = f["timestamps"][:]
+            self.cameras = sorted(f["cameras"])
+        except (KeyError, OSError) as exc:
+            raise EpisodeError(f"{self.path}: truncated or incomplete ({exc})") from None
+        steps = len(self.actions)
+        for name in self.cameras:
+            for key in ("rgb", "depth", "K", "cam_to_base", "phi"):
+                if key not in f[f"cameras/{name}"]:
+                    raise EpisodeError(f"{self.path}: cameras/{name}/{key} missing")
+                if len(f[f"cameras/{name}/{key}"]) != steps:
+                    raise EpisodeError(
+                        f"{self.path}: cameras/{name}/{key} length differs from actions ({steps})"
+                    )
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def frame(self, camera: str, t: int) -> dict[str, np.ndarray]:
+        """Camera ``camera`` at step ``t`` in the observation contract's form."""
+        g = self._file[f"cameras/{camera}"]
+        return {
+            "rgb": g["rgb"][t],
+            "depth": decode_depth(g["depth"][t]),
+            "K": g["K"][t],
+            "cam_to_base": g["cam_to_base"][t],
+        }
+
+    def phi(self, camera: str) -> np.ndarray:
+        """(T, d) memory-bank-sampling features of ``camera``, computed when written."""
+        return self._file[f"cameras/{camera}/phi"][:]
+
+    def proprio(self) -> np.ndarray | None:
+        return self._file["proprio"][:] if "proprio" in self._file else None
+
+    def image_size(self, camera: str) -> tuple[int, int]:
+        return tuple(self._file[f"cameras/{camera}/rgb"].shape[1:3])
+
+    def extra(self, key: str) -> np.ndarray:
+        return self._file[f"extras/{key}"][()]
+
+    def load(self) -> Episode:
+        """The whole episode in memory."""
+        cams = {}
+        for name in self.cameras:
+            g = self._file[f"cameras/{name}"]
+            cams[name] = {
+                "rgb": g["rgb"][:],
+                "depth": decode_depth(g["depth"][:]),
+                "K": g["K"][:],
+                "cam_to_base": g["cam_to_base"][:],
+            }
+        extras = {k: self._file[f"extras/{k}"][()] for k in self._file.get("extras", {})}
+        return Episode(
+            self.instruction,
+            self.actions,
+            cams,
+            self.timestamps,
+            self.proprio(),
+            self.metadata,
+            extras,
+        )
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def write_episode(path: str | Path, episode: Episode) -> int:
+    """Validate and write one episode atomically. Returns its size in bytes."""
+    import h5py
+
+    path = Path(path)
+    episode.validate(str(path))
+    partial = path.with_name(path.name + ".partial")
+    with h5py.File(partial, "w") as f:
+        f.attrs["format"] = EPISODE_FORMAT
+        f.attrs["instruction"] = episode.instruction
+        f.attrs["metadata"] = json.dumps(episode.metadata)
+        f.create_dataset("actions", data=np.asarray(episode.actions, dtype=np.float32))
+        f.create_dataset("timestamps", data=np.asarray(episode.timestamps, dtype=np.float64))
+        if episode.proprio is not None:
+            f.create_dataset("proprio", data=np.asarray(episode.proprio, dtype=np.float32))
+        for name, cam in episode.cameras.items():
+            g = f.create_group(f"cameras/{name}")
+            rgb = np.asarray(cam["rgb"])
+            frame = (1, *rgb.shape[1:])
+            g.create_dataset("rgb", data=rgb, chunks=frame, compression="gzip", compression_opts=4)
+            g.create_dataset(
+                "depth",
+                data=encode_depth(cam["depth"]),
+                chunks=frame[:3],
+                compression="gzip",
+                compression_opts=4,
+                shuffle=True,
+            )
+            g.create_dataset("K", data=np.asarray(cam["K"], dtype=np.float64))
+            g.create_dataset("cam_to_base", data=np.asarray(cam["cam_to_base"], np.float64))
+            g.create_dataset("phi", data=thumbnail_phi(rgb))
+        for key, value in episode.extras.items():
+            f.create_dataset(f"extras/{key}", data=value)
+    os.replace(partial, path)
+    return path.stat().st_size
+
+
+class EpisodeStore:
+    """A folder of episodes: ``episodes/<name>.h5``, ``index.jsonl``, ``store.json`` and, once
+    computed, ``action_stats.json``."""
+
+    def __init__(self, root: str | Path, create: bool = False):
+        self.root = Path(root)
+        meta = self.root / STORE_FILE
+        if not meta.exists():
+            if not create:
+                raise EpisodeError(f"{self.root}: not an episode store (no {STORE_FILE})")
+            (self.root / "episodes").mkdir(parents=True, exist_ok=True)
+            meta.write_text(json.dumps({"format": STORE_FORMAT}, indent=2))
+        elif json.loads(meta.read_text()).get("format") != STORE_FORMAT:
+            raise EpisodeError(f"{meta}: unknown store format")
+        self.index = self._read_index()
+
+    def path(self, name: str) -> Path:
+        return self.root / "episodes" / f"{name}.h5"
+
+    def _read_index(self) -> dict[str, dict]:
+        entries: dict[str, dict] = {}
+        index = self.root / INDEX_FILE
+        if index.exists():
+            for line in index.read_text().splitlines():
+                try:
+                    entry = json.loads(line)
+                except json.JSONDecodeError:  # a line cut by a crash: the file check below decides
+                    continue
+                if self.path(entry["name"]).exists():
+                    entries[entry["name"]] = entry
+        # Episodes renamed into place whose index line a crash prevented: read them back.
+        for path in sorted((self.root / "episodes").glob("*.h5")):
+            if path.stem not in entries:
+                try:
+                    entries[path.stem] = self._entry(path.stem)
+                except EpisodeError:
+                    continue
+                self._append_index(entries[path.stem])
+        return entries
+
+    def _entry(self, name: str) -> dict:
+        with EpisodeReader(self.path(name)) as reader:
+            return {
+                "name": name,
+                "steps": len(reader),
+                "instruction": reader.instruction,
+                "cameras": {c: list(reader.image_size(c)) for c in reader.cameras},
+                "bytes": self.path(name).stat().st_size,
+            }
+
+    def _append_index(self, entry: dict) -> None:
+        with open(self.root / INDEX_FILE, "a") as f:
+            f.write(json.dumps(entry) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def names(self) -> list[str]:
+        return sorted(self.index)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.index
+
+    def write(self, name: str, episode: Episode) -> None:
+        """Add an episode (atomically); refuses names with path separators."""
+        if not name or "/" in name or name.startswith("."):
+            raise ValueError(f"name: {name!r} is not a valid episode name")
+        write_episode(self.path(name), episode)
+        entry = self._entry(name)
+        self._append_index(entry)
+        self.index[name] = entry
+
+    def open(self, name: str) -> EpisodeReader:
+        if name not in self.index:
+            raise KeyError(f"{self.root}: no episode {name!r}")
+        return EpisodeReader(self.path(name))
+
+    def __iter__(self) -> Iterator[Episode]:
+        """Stream the episodes in name order, one in memory at a time."""
+        for name in self.names():
+            with self.open(name) as reader:
+                yield reader.load()
+
+    def action_statistics(self, recompute: bool = False):
+        """q01 / q99 and the rest over every action in the store, saved as action_stats.json."""
+        from fourdvla.normalize import ActionStatistics
+
+        path = self.root / STATS_FILE
+        if path.exists() and not recompute:
+            data = json.loads(path.read_text())
+            if data.get("episodes") == len(self):
+                return ActionStatistics(
+                    **{k: (v if k == "count" else tuple(v)) for k, v in data["stats"].items()}
+                )
+        actions, skipped = [], {}
+        for name in self.names():
+            try:
+                with self.open(name) as reader:
+                    actions.append(reader.actions)
+            except EpisodeError as exc:  # reported in the file, never mixed in
+                skipped[name] = str(exc)
+        if not actions:
+            raise EpisodeError(f"{self.root}: no readable episode to compute statistics from")
+        stats = ActionStatistics.from_actions(np.concatenate(actions))
+        report = {"episodes": len(self), "skipped": skipped, "stats": asdict(stats)}
+        path.write_text(json.dumps(report, indent=2))
+        return stats
+
+    def info(self) -> dict:
+        """Summary: episodes, steps, cameras and resolutions, size on disk, action ranges."""
+        cameras: dict[str, set] = {}
+        for entry in self.index.values():
+            for cam, size in entry["cameras"].items():
+                cameras.setdefault(cam, set()).add(tuple(size))
+        summary = {
+            "root": str(self.root),
+            "episodes": len(self),
+            "steps": sum(e["steps"] for e in self.index.values()),
+            "cameras": {c: sorted(s) for c, s in sorted(cameras.items())},
+            "bytes": sum(e["bytes"] for e in self.index.values()),
+        }
+        if len(self):
+            stats = self.action_statistics()
+            summary["actions"] = {
+                "min": stats.min,
+                "max": stats.max,
+                "q01": stats.q01,
+                "q99": stats.q99,
+            }
+        return summary

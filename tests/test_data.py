@@ -1,0 +1,204 @@
+import h5py
+import numpy as np
+import pytest
+import torch
+from helpers import small_model
+
+from fourdvla.data.dataset import EpisodeDataset
+from fourdvla.data.store import Episode, EpisodeError, EpisodeReader, EpisodeStore
+from fourdvla.geometry import backproject
+from fourdvla.normalize import ActionNormalizer
+from fourdvla.sampling import memory_bank_sample, thumbnail_phi
+from fourdvla.synthetic import synthetic_episode
+
+
+def make_episode(steps=10, size=(48, 64), seed=0, views=("agentview", "wrist")) -> Episode:
+    observations = synthetic_episode(steps=steps, size=size, views=views)
+    rng = np.random.default_rng(seed)
+    cameras = {
+        name: {
+            key: np.stack([o["cameras"][name][key] for o in observations])
+            for key in ("rgb", "depth", "K", "cam_to_base")
+        }
+        for name in views
+    }
+    cameras[views[0]]["depth"][:, 0, :5] = 0.0  # some missing depth
+    actions = rng.normal(0, 0.05, (steps, 7)).astype(np.float32)
+    actions[:, 6] = rng.integers(0, 2, steps)
+    return Episode(
+        instruction=observations[0]["instruction"],
+        actions=actions,
+        cameras=cameras,
+        timestamps=np.arange(steps) / 15.0,
+        proprio=np.stack([o["state"] for o in observations]),
+        metadata={"source": "synthetic", "robot": "none", "seed": seed},
+        extras={"note": np.bytes_("hello")},
+    )
+
+
+@pytest.fixture
+def store(tmp_path):
+    store = EpisodeStore(tmp_path / "store", create=True)
+    for i in range(3):
+        store.write(f"ep{i}", make_episode(steps=8 + 2 * i, seed=i))
+    return store
+
+
+def test_round_trip(tmp_path):
+    store = EpisodeStore(tmp_path, create=True)
+    original = make_episode()
+    store.write("one", original)
+    with EpisodeStore(tmp_path).open("one") as reader:
+        back = reader.load()
+        phi = reader.phi("agentview")
+    np.testing.assert_array_equal(back.actions, original.actions)
+    np.testing.assert_array_equal(back.timestamps, original.timestamps)
+    np.testing.assert_array_equal(back.proprio, original.proprio)
+    assert back.instruction == original.instruction and back.metadata == original.metadata
+    assert back.extras["note"] == b"hello"
+    for name, cam in original.cameras.items():
+        np.testing.assert_array_equal(back.cameras[name]["rgb"], cam["rgb"])  # lossless
+        np.testing.assert_array_equal(back.cameras[name]["K"], cam["K"])
+        np.testing.assert_array_equal(back.cameras[name]["cam_to_base"], cam["cam_to_base"])
+        valid = cam["depth"] > 0
+        np.testing.assert_array_equal(back.cameras[name]["depth"] > 0, valid)
+        assert np.abs(back.cameras[name]["depth"] - cam["depth"])[valid].max() <= 0.0005 + 1e-6
+    np.testing.assert_allclose(phi, thumbnail_phi(original.cameras["agentview"]["rgb"]))
+
+
+def test_index_survives_crashes(tmp_path):
+    store = EpisodeStore(tmp_path, create=True)
+    store.write("a", make_episode(seed=1))
+    store.write("b", make_episode(seed=2))
+    # A crash between the rename and the index line, and a cut index line.
+    (tmp_path / "index.jsonl").write_text(
+        (tmp_path / "index.jsonl").read_text().splitlines()[0] + '\n{"name": "b", "ste'
+    )
+    # An interrupted write: the partial file is never an episode.
+    (tmp_path / "episodes" / "c.h5.partial").write_bytes(b"half an episode")
+    reopened = EpisodeStore(tmp_path)
+    assert reopened.names() == ["a", "b"]
+    assert EpisodeStore(tmp_path).names() == ["a", "b"]  # the repaired index is kept
+
+
+def test_bad_files_and_episodes(tmp_path):
+    store = EpisodeStore(tmp_path, create=True)
+    store.write("good", make_episode())
+    truncated = tmp_path / "episodes" / "truncated.h5"
+    truncated.write_bytes(store.path("good").read_bytes()[:5000])
+    foreign = tmp_path / "episodes" / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["x"] = np.zeros(3)
+    assert EpisodeStore(tmp_path).names() == ["good"]  # both skipped
+    with pytest.raises(EpisodeError, match=r"truncated\.h5"):
+        EpisodeReader(truncated)
+    with pytest.raises(EpisodeError, match=r"foreign\.h5: not a fourdvla episode"):
+        EpisodeReader(foreign)
+
+    bad = make_episode()
+    bad.actions = bad.actions[:-1]
+    with pytest.raises(EpisodeError, match="timestamps has 10 steps, actions 9"):
+        store.write("bad", bad)
+    bad = make_episode()
+    bad.cameras["wrist"]["depth"] = bad.cameras["wrist"]["depth"][:, :-1]
+    with pytest.raises(EpisodeError, match="cameras/wrist/depth: shape"):
+        store.write("bad", bad)
+    bad = make_episode()
+    del bad.cameras["agentview"]["K"]
+    with pytest.raises(EpisodeError, match=r"cameras/agentview/K: missing \(calibration\)"):
+        store.write("bad", bad)
+    bad = make_episode()
+    bad.cameras["agentview"]["cam_to_base"] = bad.cameras["agentview"]["cam_to_base"] * 2
+    with pytest.raises(EpisodeError, match="not rigid"):
+        store.write("bad", bad)
+    assert "bad" not in EpisodeStore(tmp_path)
+    with pytest.raises(ValueError, match="name"):
+        store.write("../escape", make_episode())
+
+
+def test_info_and_statistics(store):
+    info = store.info()
+    assert info["episodes"] == 3 and info["steps"] == 8 + 10 + 12
+    assert info["cameras"] == {"agentview": [(48, 64)], "wrist": [(48, 64)]}
+    assert info["bytes"] > 0
+    all_actions = np.concatenate([store.open(n).actions for n in store.names()])
+    np.testing.assert_allclose(info["actions"]["q99"], np.quantile(all_actions, 0.99, axis=0))
+    assert (store.root / "action_stats.json").exists()
+
+
+def test_dataset_samples(store):
+    model = small_model(views=("agentview", "wrist"), window=5, num_frames=3, chunk=2)
+    dataset = EpisodeDataset(store, model.processor)
+    assert len(dataset) == 30 and dataset.skipped == []
+    name, t = dataset.locate(8 + 7)
+    assert (name, t) == ("ep1", 7)
+    sample = dataset[8 + 7]
+    assert len(sample.current) == 2 and sample.current[0].pixels.shape == (3, 112, 112)
+    assert sample.history[0].pixels.shape == (3, 56, 56)
+    # History offsets: memory bank sampling over the window of the stored frames' phi.
+    with store.open("ep1") as reader:
+        rgb = np.stack([reader.frame("agentview", i)["rgb"] for i in range(len(reader))])
+        actions = reader.actions
+    expected = memory_bank_sample(thumbnail_phi(rgb[7 - np.arange(5)]), 3)
+    assert sample.history_offsets == expected[1:]
+    # Normalised chunk targets, the last action repeated past the end.
+    normalizer = ActionNormalizer("bounds_q99", store.action_statistics())
+    np.testing.assert_allclose(sample.actions, normalizer.normalize(actions[[7, 8]]), atol=1e-6)
+    last = dataset[8 + 9]
+    np.testing.assert_allclose(last.actions, normalizer.normalize(actions[[9, 9]]), atol=1e-6)
+    assert dataset[0].history == [] and dataset[1].history_offsets == [1]
+    # DROID scaling is selectable.
+    droid = EpisodeDataset(store, model.processor, normalization="droid_scale")
+    np.testing.assert_allclose(droid[8 + 7].actions[0, :3], actions[7, :3] * 15, rtol=1e-5)
+
+
+def test_random_crop_keeps_the_geometry(store):
+    model = small_model(num_frames=1)
+    dataset = EpisodeDataset(store, model.processor, augment=True)
+    plain = EpisodeDataset(store, model.processor, augment=False)
+    a, b = dataset[3].current[0], plain[3].current[0]
+    assert not torch.equal(a.pixels, b.pixels)  # cropped
+    assert torch.equal(dataset[3].current[0].pixels, a.pixels)  # deterministic per epoch
+    dataset.set_epoch(1)
+    assert not torch.equal(dataset[3].current[0].pixels, a.pixels)
+    # The synthetic table is the plane z = 0: cropped points stay on it.
+    for view in (a, b):
+        z = view.points[..., 2][view.point_mask]
+        assert (z.abs() < 0.005).float().mean() > 0.5
+
+
+def test_dataloader_workers_agree_and_feed_the_model(store):
+    model = small_model(views=("agentview", "wrist"), window=5, num_frames=3)
+    dataset = EpisodeDataset(store, model.processor)
+
+    def batches(workers):
+        loader = torch.utils.data.DataLoader(
+            dataset, batch_size=4, num_workers=workers, collate_fn=dataset.collate
+        )
+        return list(loader)
+
+    serial, parallel = batches(0), batches(2)
+    assert len(serial) == len(parallel) == 8
+    for x, y in zip(serial, parallel, strict=True):
+        assert torch.equal(x.current_pixels, y.current_pixels)
+        assert torch.equal(x.history_offsets, y.history_offsets)
+    out = model(serial[3])
+    assert torch.isfinite(out.loss)
+
+
+def test_dataset_skips_bad_episodes(store):
+    store.path("ep2").write_bytes(store.path("ep2").read_bytes()[:4000])
+    model = small_model(views=("agentview", "wrist"))
+    dataset = EpisodeDataset(store, model.processor)
+    assert dataset.episodes == ["ep0", "ep1"] and dataset.skipped[0][0] == "ep2"
+    assert "ep2.h5" in dataset.skipped[0][1]
+    wrist_only = small_model(views=("front",))
+    assert EpisodeDataset(store, wrist_only.processor).skipped[0][1] == "no camera ['front']"
+
+
+def test_backprojection_of_stored_frames_lands_on_the_table(store):
+    with store.open("ep0") as reader:
+        frame = reader.frame("agentview", 0)
+    points = backproject(frame["depth"], frame["K"], frame["cam_to_base"])
+    z = points[..., 2][np.isfinite(points[..., 2])]
+    assert np.mean(np.abs(z) < 0.001) > 0.5  # mm depth keeps the table within a millimetre
