@@ -1,3 +1,5 @@
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -202,3 +204,15 @@ def test_backprojection_of_stored_frames_lands_on_the_table(store):
     points = backproject(frame["depth"], frame["K"], frame["cam_to_base"])
     z = points[..., 2][np.isfinite(points[..., 2])]
     assert np.mean(np.abs(z) < 0.001) > 0.5  # mm depth keeps the table within a millimetre
+
+
+def test_data_info_command(store, capsys):
+    from fourdvla.cli import main
+
+    assert main(["data", "info", str(store.root)]) == 0
+    printed = capsys.readouterr().out
+    assert "3 episodes, 30 steps" in printed and "camera agentview: 48x64" in printed
+    assert main(["data", "info", str(store.root), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 3
+    assert main(["data", "info", str(store.root / "episodes")]) == 2
+    assert "not an episode store" in capsys.readouterr().err
