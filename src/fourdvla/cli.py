@@ -239,6 +239,56 @@ def _data_libero_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    """Train a recipe on an episode store."""
+    from fourdvla.train import get_recipe, train
+
+    recipe = get_recipe(args.recipe).override(args.set or [])
+    summary = train(recipe, args.data, args.out, resume=args.resume, wandb=args.wandb)
+    print(f"trained {summary['steps']} steps; model in {summary['model']}")
+    for name, reason in summary["skipped_episodes"]:
+        print(f"  skipped episode {name}: {reason}")
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    """Closed-loop evaluation of a checkpoint in LIBERO or MV-Bench."""
+    from fourdvla.eval import evaluate_libero, evaluate_mvbench
+    from fourdvla.eval.libero import azimuth_table
+
+    common = {
+        "init_states": parse_indices(args.init_states),
+        "seeds": parse_indices(args.seeds),
+        "workers": args.workers,
+        "height": args.size,
+        "width": args.size,
+        "hard_reset": not args.soft_reset,
+        "max_steps": args.max_steps,
+        "tasks": parse_indices(args.tasks) if args.tasks else None,
+    }
+    if args.benchmark == "libero":
+        info = evaluate_libero(args.checkpoint, args.out, suite=args.suite, **common)
+    else:
+        azimuths = _rig_azimuths(args.views) if args.views else None
+        info = evaluate_mvbench(args.checkpoint, args.out, azimuths=azimuths, **common)
+    print(f"{'group':<16} {'task':>4} {'success %':>10} {'seeds mean +- std':>20}")
+    for task in info["per_task"]:
+        m = task["metrics"]
+        print(
+            f"{task['task_group']:<16} {task['task_id']:>4} {m['pc_success']:>10.1f} "
+            f"{m['pc_success_mean']:>12.1f} +- {m['pc_success_std']:.1f}"
+        )
+    o = info["overall"]
+    print(
+        f"overall: {o['pc_success']:.1f}% of {o['n_episodes']} episodes "
+        f"({o['pc_success_mean']:.1f} +- {o['pc_success_std']:.1f} over seeds); "
+        f"{len(o['errors'])} crashed; {args.out}/eval_info.json"
+    )
+    if args.benchmark == "mvbench":
+        print(azimuth_table(info))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fourdvla", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -308,6 +358,39 @@ def build_parser() -> argparse.ArgumentParser:
         "--keep-failed", action="store_true", help="keep demos whose replay fails the task"
     )
     render.set_defaults(run=_data_libero_render)
+
+    tr = commands.add_parser("train", help="train a 4D-VLA recipe on an episode store")
+    tr.add_argument("--recipe", required=True, help="droid-pretrain, libero-finetune or demo-cpu")
+    tr.add_argument("--data", required=True, help="episode store")
+    tr.add_argument("--out", required=True, help="run folder (checkpoints, logs, final model)")
+    tr.add_argument(
+        "--set",
+        nargs="*",
+        metavar="KEY=VALUE",
+        help="override recipe fields, or model.<field> for the model config",
+    )
+    tr.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    tr.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
+    tr.set_defaults(run=_train)
+
+    ev = commands.add_parser("eval", help="closed-loop evaluation (needs the sim extra)")
+    ev.add_argument("benchmark", choices=["libero", "mvbench"])
+    ev.add_argument("checkpoint", help="a from_pretrained folder (a run's model/ or checkpoint)")
+    ev.add_argument("--out", required=True, help="results folder (resumes if it has results)")
+    ev.add_argument("--suite", default="libero_spatial")
+    ev.add_argument("--tasks", default="", help="task indices (default: all)")
+    ev.add_argument("--init-states", default="0-49")
+    ev.add_argument("--seeds", default="0-2")
+    ev.add_argument("--views", default="", help="MV-Bench azimuths: train, test, all or a list")
+    ev.add_argument("--workers", type=int, default=1)
+    ev.add_argument("--size", type=int, default=256, help="render size in pixels")
+    ev.add_argument("--max-steps", type=int, default=0, help="0: the suite's limit")
+    ev.add_argument(
+        "--soft-reset",
+        action="store_true",
+        help="reset in place (fast) instead of the protocol's hard reset",
+    )
+    ev.set_defaults(run=_eval)
     return parser
 
 

@@ -1,0 +1,295 @@
+"""The training loop, on ``accelerate``: one code path for CPU, one GPU, DDP / FSDP and several
+nodes (launch with ``accelerate launch`` or ``torchrun``).
+
+Output folder::
+
+    out/
+      recipe.json            the recipe as run (after overrides)
+      metrics.jsonl          one line per optimizer step: loss terms, learning rate, samples/s
+      checkpoints/step_<n>/  model/ (a from_pretrained folder with the action statistics),
+                             accelerate's optimizer, scheduler and RNG state, trainer_state.json
+      checkpoints/latest     the name of the newest complete checkpoint
+      model/                 the final model (from_pretrained folder)
+      tensorboard/           TensorBoard logs (wandb instead or as well, when asked)
+
+Checkpoints are written to a temporary folder and renamed into place, and ``latest`` is replaced
+atomically after that, so a crash never leaves a corrupt latest checkpoint. ``resume=True``
+restores the model, optimizer, scheduler, RNG states and the position in the data (epoch and
+batch), so a resumed run's losses match an uninterrupted one's.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+
+import torch
+
+from fourdvla.data.dataset import EpisodeDataset
+from fourdvla.data.store import EpisodeStore
+from fourdvla.model import FourDVLA
+from fourdvla.train.recipes import Recipe
+
+CHECKPOINTS = "checkpoints"
+LATEST = "latest"
+STATE_FILE = "trainer_state.json"
+
+
+def build_model(recipe: Recipe) -> FourDVLA:
+    """The recipe's model: a fourdvla checkpoint, a local InternVL checkpoint, or a preset."""
+    dtype = torch.float32  # master weights; bf16 comes from autocast
+    if recipe.init_from:
+        path = Path(recipe.init_from)
+        config = path / "config.json"
+        if not config.exists():
+            raise ValueError(f"init_from: {path} has no config.json")
+        if "internvl" in json.loads(config.read_text()):
+            return FourDVLA.from_pretrained(path, dtype=dtype)
+        return FourDVLA.from_internvl(path, dtype=dtype, **recipe.model)
+    return FourDVLA.from_preset(recipe.preset, dtype=dtype, seed=recipe.seed, **recipe.model)
+
+
+def parameter_groups(model: FourDVLA, weight_decay: float) -> list[dict]:
+    """AdamW groups: weight decay on weight matrices only, none on biases, norms, embeddings
+    and the action query. The frozen vision tower is left out."""
+    decay, no_decay = [], []
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        flat = param.ndim < 2 or "norm" in name or "embed" in name or name == "action_query"
+        (no_decay if flat else decay).append(param)
+    return [
+        {"params": decay, "weight_decay": weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
+
+
+def check_dataset(dataset: EpisodeDataset, model: FourDVLA) -> None:
+    """Fail before any work when the data cannot feed this model."""
+    if not dataset.episodes:
+        reasons = sorted({reason for _, reason in dataset.skipped}) or ["the store is empty"]
+        raise ValueError(
+            f"data: no usable episode for views {list(model.config.views)} in "
+            f"{dataset.store.root}: {'; '.join(reasons)}"
+        )
+
+
+def latest_checkpoint(out: Path) -> Path | None:
+    pointer = out / CHECKPOINTS / LATEST
+    if not pointer.exists():
+        return None
+    path = out / CHECKPOINTS / pointer.read_text().strip()
+    return path if (path / STATE_FILE).exists() else None
+
+
+def train(
+    recipe: Recipe,
+    data: str | Path,
+    out: str | Path,
+    resume: bool = False,
+    wandb: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Train ``recipe`` on the episode store ``data``, writing to ``out``. Returns a summary."""
+    from accelerate import Accelerator
+    from accelerate.utils import DataLoaderConfiguration, ProjectConfiguration, set_seed
+    from tqdm import tqdm
+    from transformers import get_cosine_schedule_with_warmup
+
+    out = Path(out)
+    resume_from = latest_checkpoint(out) if resume else None
+    if resume and resume_from is None:
+        raise ValueError(f"resume: {out} has no complete checkpoint")
+    trackers = ["tensorboard"] + (["wandb"] if wandb else [])
+    accelerator = Accelerator(
+        mixed_precision=recipe.precision,
+        gradient_accumulation_steps=recipe.grad_accumulation,
+        log_with=trackers,
+        project_config=ProjectConfiguration(project_dir=str(out), logging_dir=str(out)),
+        # The DataLoader's batch is the global micro-batch, split over the processes, so one and
+        # several processes see the same samples at every step.
+        dataloader_config=DataLoaderConfiguration(split_batches=True, use_seedable_sampler=True),
+    )
+    micro_batch = recipe.batch_size // recipe.grad_accumulation
+    if micro_batch % accelerator.num_processes:
+        raise ValueError(
+            f"batch_size / grad_accumulation = {micro_batch} does not split over "
+            f"{accelerator.num_processes} processes"
+        )
+    set_seed(recipe.seed)
+
+    store = EpisodeStore(data)
+    model = build_model(recipe)
+    dataset = EpisodeDataset(
+        store,
+        model.processor,
+        normalization=recipe.normalization,
+        augment=recipe.augment,
+        seed=recipe.seed,
+    )
+    check_dataset(dataset, model)
+    model.processor.normalizer = dataset.normalizer  # travels with every checkpoint
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_size=micro_batch,
+        shuffle=True,
+        drop_last=True,
+        num_workers=recipe.num_workers,
+        collate_fn=dataset.collate,
+        # Not persistent: workers restart each epoch and so see the epoch's augmentation seed.
+    )
+    if len(loader) == 0:
+        raise ValueError(f"data: {len(dataset)} samples are fewer than one batch of {micro_batch}")
+    steps_per_epoch = len(loader) // recipe.grad_accumulation
+    total_steps = recipe.max_steps or math.ceil(recipe.epochs * steps_per_epoch)
+    optimizer = torch.optim.AdamW(
+        parameter_groups(model, recipe.weight_decay), lr=recipe.learning_rate
+    )
+    scheduler = get_cosine_schedule_with_warmup(
+        optimizer, round(recipe.warmup_ratio * total_steps), total_steps
+    )
+    model, optimizer, loader, scheduler = accelerator.prepare(model, optimizer, loader, scheduler)
+    unwrapped = accelerator.unwrap_model(model)
+
+    # Model weights go into the checkpoint's from_pretrained folder, not accelerate's files.
+    accelerator.register_save_state_pre_hook(lambda models, weights, _: weights.clear())
+    accelerator.register_load_state_pre_hook(lambda models, _: models.clear())
+
+    step, start_epoch, skip = 0, 0, 0
+    if resume_from is not None:
+        state = json.loads((resume_from / STATE_FILE).read_text())
+        accelerator.load_state(str(resume_from))
+        reloaded = FourDVLA.from_pretrained(resume_from / "model", dtype=torch.float32)
+        unwrapped.load_state_dict(reloaded.state_dict())
+        step, start_epoch, skip = state["step"], state["epoch"], state["batch_in_epoch"]
+    if accelerator.is_main_process:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2))
+    accelerator.init_trackers(
+        "tensorboard",
+        config={
+            k: v for k, v in recipe.to_dict().items() if isinstance(v, (int, float, str, bool))
+        },
+    )
+
+    def checkpoint(epoch: int, batch_in_epoch: int) -> None:
+        root = out / CHECKPOINTS
+        name = f"step_{step:07d}"
+        tmp = root / f".tmp_{name}"
+        if accelerator.is_main_process:
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+        accelerator.wait_for_everyone()
+        accelerator.save_state(str(tmp))
+        if accelerator.is_main_process:
+            unwrapped.save_pretrained(tmp / "model")
+            state = {
+                "step": step,
+                "epoch": epoch,
+                "batch_in_epoch": batch_in_epoch,
+                "total_steps": total_steps,
+                "recipe": recipe.name,
+            }
+            (tmp / STATE_FILE).write_text(json.dumps(state, indent=2))
+            shutil.rmtree(root / name, ignore_errors=True)
+            os.replace(tmp, root / name)
+            pointer = root / f".{LATEST}.tmp"
+            pointer.write_text(name)
+            os.replace(pointer, root / LATEST)
+        accelerator.wait_for_everyone()
+
+    metrics = None
+    if accelerator.is_main_process:
+        path = out / "metrics.jsonl"
+        kept = []
+        if path.exists():  # drop what a killed run logged after its last checkpoint
+            kept = [
+                line
+                for line in path.read_text().splitlines()
+                if line and json.loads(line)["step"] <= step
+            ]
+        path.write_text("".join(line + "\n" for line in kept))
+        metrics = open(path, "a")
+    bar = tqdm(
+        total=total_steps,
+        initial=step,
+        desc=recipe.name,
+        dynamic_ncols=True,
+        disable=not (progress and accelerator.is_main_process),
+    )
+    epoch = start_epoch
+    tick, samples = time.perf_counter(), 0
+    model.train()
+    while step < total_steps:
+        loader.set_epoch(epoch)
+        dataset.set_epoch(epoch)
+        batches = accelerator.skip_first_batches(loader, skip * recipe.grad_accumulation)
+        batch_in_epoch = skip
+        skip = 0
+        sums: dict[str, float] = {}
+        for inputs in batches:
+            with accelerator.accumulate(model):
+                output = model(inputs)
+                accelerator.backward(output.loss)
+                if accelerator.sync_gradients:
+                    accelerator.clip_grad_norm_(model.parameters(), recipe.max_grad_norm)
+                optimizer.step()
+                scheduler.step()
+                optimizer.zero_grad()
+            for key, value in output.losses.items():
+                sums[key] = sums.get(key, 0.0) + float(value.detach())
+            samples += micro_batch
+            if not accelerator.sync_gradients:
+                continue
+            step += 1
+            batch_in_epoch += 1
+            terms = {k: v / recipe.grad_accumulation for k, v in sums.items()}
+            terms = {
+                k: float(accelerator.reduce(torch.tensor(v), "mean")) for k, v in terms.items()
+            }
+            sums = {}
+            rate = samples / (time.perf_counter() - tick)
+            record = {
+                "step": step,
+                "epoch": epoch,
+                **terms,
+                "lr": scheduler.get_last_lr()[0],
+                "samples_per_s": rate,
+            }
+            if metrics is not None:
+                metrics.write(json.dumps(record) + "\n")
+                metrics.flush()
+            if step % recipe.log_every == 0 or step == total_steps:
+                accelerator.log(
+                    {f"train/{k}": v for k, v in record.items() if k != "step"}, step=step
+                )
+            bar.set_postfix(
+                {k: f"{terms[k]:.3f}" for k in ("loss", "translation", "rotation", "gripper")}
+                | {"s/s": f"{rate:.1f}"}
+            )
+            bar.update()
+            if step % recipe.checkpoint_every == 0 or step == total_steps:
+                checkpoint(epoch, batch_in_epoch)
+            if step >= total_steps:
+                break
+        else:
+            epoch += 1
+    bar.close()
+    if accelerator.is_main_process:
+        final = out / "model"
+        shutil.rmtree(final, ignore_errors=True)
+        unwrapped.save_pretrained(final)
+        metrics.close()
+    accelerator.end_training()
+    accelerator.wait_for_everyone()
+    return {
+        "steps": step,
+        "epochs": epoch,
+        "samples": len(dataset),
+        "skipped_episodes": dataset.skipped,
+        "model": str(out / "model"),
+    }
