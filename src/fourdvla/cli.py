@@ -289,6 +289,23 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo(args: argparse.Namespace) -> int:
+    """Scripted demonstrations -> train the tiny 4D-VLA -> closed-loop success, on this CPU."""
+    from fourdvla.demo import DemoSettings, run_demo
+
+    changes = {"out": args.out, "workers": args.workers, "spatial": not args.no_spatial}
+    settings = DemoSettings.quick(**changes) if args.quick else DemoSettings(**changes)
+    results = run_demo(settings)
+    t = results["timings_s"]
+    print(
+        f"demo: {results['demonstrations']} demonstrations, held-out success "
+        f"{results['successes']}/{results['episodes']} = {results['pc_success']:.0f}% "
+        f"(record {t['record_s']:.0f} s, train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s)"
+    )
+    print(f"report: {args.out}/report")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fourdvla", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -391,6 +408,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="reset in place (fast) instead of the protocol's hard reset",
     )
     ev.set_defaults(run=_eval)
+
+    demo = commands.add_parser("demo", help="record, train and evaluate a tiny 4D-VLA on CPU")
+    demo.add_argument("--quick", action="store_true", help="a smoke run of a few minutes")
+    demo.add_argument("--out", default="outputs/demo")
+    demo.add_argument("--workers", type=int, default=2)
+    demo.add_argument("--no-spatial", action="store_true", help="without the 3D embedding")
+    demo.set_defaults(run=_demo)
     return parser
 
 

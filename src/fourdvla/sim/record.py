@@ -30,6 +30,7 @@ class RecordJob:
         cameras: camera names to render; rig: MV-Bench azimuths to add as cameras ``mv_<az>``.
         height / width: image size in pixels.
         actions: (T, 7) project actions to replay instead of running the expert.
+        keep_failed: also store expert rollouts that fail the task (dropped by default).
     """
 
     suite: str
@@ -42,6 +43,7 @@ class RecordJob:
     width: int = 128
     seed: int = 0
     actions: np.ndarray | None = field(default=None, compare=False)
+    keep_failed: bool = False
 
     @property
     def name(self) -> str:
@@ -113,6 +115,14 @@ def record(job: RecordJob, env=None, store=None) -> dict:
             hard_reset=False,
         )
     states, actions, success = rollout(env, job)
+    if not success and job.actions is None and not job.keep_failed:
+        return {
+            "name": job.name,
+            "skipped": False,
+            "success": False,
+            "dropped": True,
+            "steps": len(actions),
+        }
     frames, proprio = render_states(env, states)
     metadata = {
         "source": "replay" if job.actions is not None else "fourdvla.sim.expert",

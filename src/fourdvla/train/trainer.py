@@ -106,6 +106,8 @@ def train(
         raise ValueError(f"resume: {out} has no complete checkpoint")
     trackers = ["tensorboard"] + (["wandb"] if wandb else [])
     accelerator = Accelerator(
+        # Without a GPU, several processes (torchrun / accelerate launch) train with gloo.
+        cpu=not torch.cuda.is_available(),
         mixed_precision=recipe.precision,
         gradient_accumulation_steps=recipe.grad_accumulation,
         log_with=trackers,
@@ -284,8 +286,8 @@ def train(
         shutil.rmtree(final, ignore_errors=True)
         unwrapped.save_pretrained(final)
         metrics.close()
-    accelerator.end_training()
     accelerator.wait_for_everyone()
+    accelerator.end_training()  # also ends the process group
     return {
         "steps": step,
         "epochs": epoch,

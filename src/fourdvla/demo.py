@@ -1,0 +1,152 @@
+"""``fourdvla demo``: the whole loop on one CPU box, from scripted demonstrations to closed-loop
+success.
+
+1. Record scripted-expert demonstrations of one libero_spatial task (RGB-D + calibration) into an
+   episode store (reused when already there).
+2. Train the tiny 4D-VLA with the ``demo-cpu`` recipe.
+3. Evaluate it closed loop on held-out init states.
+4. Write a report folder: ``results.json``, ``loss.png``, ``success.md`` and one rollout video.
+
+Every stage resumes: the store skips recorded episodes, training continues from its latest
+checkpoint, the evaluation skips finished episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """What the demo runs. ``quick`` shrinks everything to a smoke run of a few minutes."""
+
+    out: str = "outputs/demo"
+    task: int = 0
+    train_states: tuple[int, ...] = tuple(range(40))
+    test_states: tuple[int, ...] = tuple(range(40, 50))
+    size: int = 128
+    workers: int = 2
+    spatial: bool = True
+    train_overrides: tuple[str, ...] = ()
+    max_eval_steps: int = 0
+
+    @classmethod
+    def quick(cls, **changes) -> DemoSettings:
+        base = cls(
+            train_states=tuple(range(3)),
+            test_states=(40,),
+            max_eval_steps=40,
+            train_overrides=("max_steps=20", "batch_size=8", "checkpoint_every=10"),
+        )
+        return base if not changes else cls(**{**asdict(base), **changes})
+
+
+def loss_plot(metrics: Path, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for key in ("loss", "translation", "rotation", "gripper"):
+        ax.plot([r["step"] for r in rows], [r[key] for r in rows], label=key)
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("loss (normalised actions)")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.set_title("demo-cpu training loss")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
+    from fourdvla.eval import evaluate_libero
+    from fourdvla.sim.record import RecordJob, record_all
+    from fourdvla.train import get_recipe, train
+    from fourdvla.train.trainer import latest_checkpoint
+
+    out = Path(settings.out)
+    report = out / "report"
+    report.mkdir(parents=True, exist_ok=True)
+    timings = {}
+
+    tick = time.perf_counter()
+    store = out / "episodes"
+    jobs = [
+        RecordJob(
+            "libero_spatial",
+            settings.task,
+            i,
+            str(store),
+            cameras=("agentview",),
+            height=settings.size,
+            width=settings.size,
+        )
+        for i in settings.train_states
+    ]
+    recorded = record_all(jobs, workers=settings.workers, progress=progress)
+    failed = [r for r in recorded if "error" in r]
+    if failed:
+        raise RuntimeError(f"recording failed: {failed[0]}")
+    timings["record_s"] = time.perf_counter() - tick
+
+    tick = time.perf_counter()
+    overrides = [*settings.train_overrides, f"model.spatial={str(settings.spatial).lower()}"]
+    recipe = get_recipe("demo-cpu").override(overrides)
+    run = out / ("run" if settings.spatial else "run_no_spatial")
+    if not (run / "model" / "model.safetensors").exists():
+        train(recipe, store, run, resume=latest_checkpoint(run) is not None, progress=progress)
+    timings["train_s"] = time.perf_counter() - tick
+
+    tick = time.perf_counter()
+    evaluation = out / ("eval" if settings.spatial else "eval_no_spatial")
+    info = evaluate_libero(
+        run / "model",
+        evaluation,
+        suite="libero_spatial",
+        tasks=[settings.task],
+        init_states=settings.test_states,
+        seeds=(0,),
+        workers=settings.workers,
+        height=settings.size,
+        width=settings.size,
+        hard_reset=False,
+        max_steps=settings.max_eval_steps,
+        progress=progress,
+    )
+    timings["eval_s"] = time.perf_counter() - tick
+
+    suffix = "" if settings.spatial else "_no_spatial"
+    loss_plot(run / "metrics.jsonl", report / f"loss{suffix}.png")
+    videos = info["overall"]["video_paths"]
+    if videos:
+        shutil.copy(videos[0], report / f"rollout{suffix}.mp4")
+    episodes = info["per_episode"]
+    lines = ["| init state | success | steps |", "|---|---|---|"]
+    lines += [
+        f"| {e['init_state']} | {'yes' if e['success'] else 'no'} | {e['steps']} |"
+        for e in episodes
+    ]
+    lines.append(f"| **all {len(episodes)}** | **{info['overall']['pc_success']:.0f}%** | |")
+    (report / f"success{suffix}.md").write_text("\n".join(lines) + "\n")
+    results = {
+        "settings": asdict(settings),
+        "recipe": recipe.to_dict(),
+        "demonstrations": len(settings.train_states),
+        "demonstration_successes": sum(r.get("success", False) for r in recorded),
+        "held_out_init_states": list(settings.test_states),
+        "pc_success": info["overall"]["pc_success"],
+        "successes": sum(e["success"] for e in episodes),
+        "episodes": len(episodes),
+        "timings_s": timings,
+        "total_s": sum(timings.values()),
+        "eval_info": str(evaluation / "eval_info.json"),
+    }
+    (report / f"results{suffix}.json").write_text(json.dumps(results, indent=2))
+    return results

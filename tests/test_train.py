@@ -1,0 +1,169 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from safetensors.torch import load_file
+from test_data import make_episode
+
+from fourdvla.data.store import EpisodeStore
+from fourdvla.train import RECIPES, get_recipe, train
+
+FAST = ["batch_size=8", "num_workers=0", "checkpoint_every=3", "log_every=1"]
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    store = EpisodeStore(tmp_path_factory.mktemp("train") / "store", create=True)
+    for i in range(4):
+        store.write(f"ep{i}", make_episode(steps=12, seed=i, views=("agentview",)))
+    return store
+
+
+def cli(*args, torchrun=False):
+    prefix = [sys.executable, "-m", "fourdvla.cli"]
+    if torchrun:
+        prefix = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            str(29600 + os.getpid() % 300),
+            "-m",
+            "fourdvla.cli",
+        ]
+    return [*prefix, *args]
+
+
+def weights(run):
+    return load_file(run / "model" / "model.safetensors")
+
+
+def losses(run):
+    return [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_the_papers_recipes():
+    droid, libero = RECIPES["droid-pretrain"], RECIPES["libero-finetune"]
+    assert (droid.learning_rate, droid.batch_size, droid.epochs) == (2e-5, 512, 1.0)
+    assert droid.normalization == "droid_scale" and droid.model["lambda_d"] == 1.0
+    assert droid.model["current_size"] == (252, 448) and droid.preset == "internvl2.5-4b"
+    assert (droid.model["window"], droid.model["num_frames"]) == (20, 6)
+    assert (libero.learning_rate, libero.batch_size, libero.epochs) == (4e-5, 128, 20.0)
+    assert libero.model["lambda_d"] == 0.0 and libero.normalization == "bounds_q99"
+    assert (libero.model["window"], libero.model["num_frames"]) == (20, 5)
+    assert libero.model["current_size"] == (448, 448)
+    assert libero.model["history_size"] == (224, 224)
+    for recipe in RECIPES.values():
+        recipe.model_config()  # every recipe builds a valid model config
+
+
+def test_overrides():
+    recipe = get_recipe("demo-cpu").override(
+        [
+            "max_steps=7",
+            "augment=false",
+            "model.views=agentview,robot0_eye_in_hand",
+            "model.current_size=224,224",
+            "learning_rate=3e-4",
+            "model.spatial=no",
+        ]
+    )
+    assert recipe.max_steps == 7 and recipe.augment is False and recipe.learning_rate == 3e-4
+    assert recipe.model["views"] == ("agentview", "robot0_eye_in_hand")
+    assert recipe.model["current_size"] == (224, 224) and recipe.model["spatial"] is False
+    with pytest.raises(ValueError, match="no field 'max_step'"):
+        recipe.override(["max_step=3"])
+    with pytest.raises(ValueError, match="FourDVLAConfig has no field 'spacial'"):
+        recipe.override(["model.spacial=true"])
+    with pytest.raises(ValueError, match="not key=value"):
+        recipe.override(["max_steps"])
+    with pytest.raises(ValueError, match="recipe: unknown 'demo'"):
+        get_recipe("demo")
+
+
+def test_two_processes_match_one(store, tmp_path):
+    common = [
+        "train",
+        "--recipe",
+        "demo-cpu",
+        "--data",
+        str(store.root),
+        "--set",
+        *FAST,
+        "max_steps=3",
+    ]
+    subprocess.run(cli(*common, "--out", str(tmp_path / "one")), check=True, capture_output=True)
+    result = subprocess.run(
+        cli(*common, "--out", str(tmp_path / "two"), torchrun=True),
+        capture_output=True,
+        text=True,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    one, two = weights(tmp_path / "one"), weights(tmp_path / "two")
+    for name, tensor in one.items():
+        np.testing.assert_allclose(two[name].numpy(), tensor.numpy(), atol=1e-4, err_msg=name)
+    np.testing.assert_allclose(losses(tmp_path / "two"), losses(tmp_path / "one"), rtol=1e-5)
+
+
+def test_a_killed_run_resumes_exactly(store, tmp_path):
+    common = [
+        "train",
+        "--recipe",
+        "demo-cpu",
+        "--data",
+        str(store.root),
+        "--set",
+        *FAST,
+        "max_steps=30",
+    ]
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        cli(*common, "--out", str(killed)),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    first = killed / "checkpoints" / "step_0000003" / "trainer_state.json"
+    deadline = time.time() + 300
+    while not first.exists():
+        assert proc.poll() is None and time.time() < deadline, "no checkpoint was written"
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    latest = (killed / "checkpoints" / "latest").read_text()
+    assert not (killed / "model").exists() and latest.startswith("step_")
+    subprocess.run(cli(*common, "--out", str(killed), "--resume"), check=True, capture_output=True)
+    whole = tmp_path / "whole"
+    subprocess.run(cli(*common, "--out", str(whole)), check=True, capture_output=True)
+    np.testing.assert_allclose(losses(killed), losses(whole), rtol=1e-6)
+    assert len(losses(killed)) == 30
+    for name, tensor in weights(whole).items():
+        np.testing.assert_allclose(
+            weights(killed)[name].numpy(), tensor.numpy(), atol=1e-6, err_msg=name
+        )
+    # Every checkpoint is a from_pretrained folder carrying the action statistics.
+    assert (whole / "checkpoints" / "step_0000030" / "model" / "action_stats.json").exists()
+
+
+def test_bad_inputs_fail_before_any_work(store, tmp_path):
+    recipe = get_recipe("demo-cpu").override([*FAST, "max_steps=2"])
+    wrist = recipe.override(["model.views=robot0_eye_in_hand"])
+    with pytest.raises(ValueError, match=r"no usable episode for views \['robot0_eye_in_hand'\]"):
+        train(wrist, store.root, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "checkpoints").exists()
+    with pytest.raises(ValueError, match=r"resume: .* has no complete checkpoint"):
+        train(recipe, store.root, tmp_path / "nothing", resume=True, progress=False)
+    with pytest.raises(ValueError, match=r"init_from: .* has no config\.json"):
+        train(
+            recipe.override([f"init_from={tmp_path}"]), store.root, tmp_path / "x", progress=False
+        )
+    with pytest.raises(ValueError, match="not an episode store"):
+        train(recipe, tmp_path, tmp_path / "y", progress=False)
