@@ -1,0 +1,113 @@
+"""Closed-loop evaluation on short LIBERO episodes with a tiny (untrained) checkpoint."""
+
+import json
+
+import pytest
+
+pytest.importorskip("libero.libero", reason="needs the sim extra")
+
+from helpers import small_model
+
+from fourdvla.eval import evaluate_libero, evaluate_mvbench
+from fourdvla.eval.libero import EvalJob, EvalSettings, run_jobs
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "model"
+    small_model(views=("agentview",)).save_pretrained(path)
+    return path
+
+
+def test_one_short_episode_per_worker_and_resume(checkpoint, tmp_path):
+    out = tmp_path / "eval"
+    info = evaluate_libero(
+        checkpoint,
+        out,
+        tasks=[0],
+        init_states=[0, 1],
+        seeds=[0],
+        workers=2,
+        height=64,
+        width=64,
+        hard_reset=False,
+        max_steps=3,
+        progress=False,
+    )
+    overall = info["overall"]
+    assert overall["n_episodes"] == 2 and overall["pc_success"] == 0.0
+    assert {"avg_sum_reward", "avg_max_reward", "eval_s", "eval_ep_s", "video_paths"} <= set(
+        overall
+    )
+    assert info["per_task"][0]["task_group"] == "libero_spatial"
+    assert info["per_task"][0]["metrics"]["successes"] == [False, False]
+    assert "libero_spatial" in info["per_group"]
+    protocol = info["protocol"]
+    assert protocol["init_states"] == [0, 1] and protocol["seeds"] == [0]
+    assert protocol["max_steps"] == {"libero_spatial": 3} and protocol["wait_steps"] == 10
+    assert len(protocol["checkpoint_sha256"]) == 64 and "torch" in protocol["packages"]
+    assert "vertical flip" in protocol["image_orientation"]
+    assert all(e["steps"] == 3 for e in info["per_episode"])
+    assert len(overall["video_paths"]) == 1  # one video per task
+    assert (out / "eval_info.json").exists()
+
+    # Resume: finished episodes are skipped, new ones run.
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    again = evaluate_libero(
+        checkpoint,
+        out,
+        tasks=[0],
+        init_states=[0, 1, 2],
+        seeds=[0],
+        workers=1,
+        height=64,
+        width=64,
+        hard_reset=False,
+        max_steps=3,
+        progress=False,
+    )
+    assert again["overall"]["n_episodes"] == 3
+    new = (out / "episodes.jsonl").read_text().splitlines()
+    assert new[:2] == lines and len(new) == 3
+    assert json.loads(new[2])["init_state"] == 2
+
+
+def test_a_crashed_episode_is_a_failure_and_the_run_goes_on(checkpoint, tmp_path):
+    settings = EvalSettings(
+        str(checkpoint), str(tmp_path), height=32, width=32, hard_reset=False, max_steps=2
+    )
+    jobs = [
+        EvalJob("libero_spatial", 0, 0, 0, (("agentview", "no_such_camera"),)),
+        EvalJob("libero_spatial", 0, 1, 0, (("agentview", "agentview"),)),
+    ]
+    records = run_jobs(jobs, settings, workers=1, progress=False)
+    assert "no_such_camera" in records[0]["error"] and not records[0]["success"]
+    assert "error" not in records[1] and records[1]["steps"] == 2
+
+
+def test_mvbench_layout(checkpoint, tmp_path):
+    info = evaluate_mvbench(
+        checkpoint,
+        tmp_path,
+        azimuths=[0, 15],
+        tasks=[0],
+        init_states=[0],
+        height=48,
+        width=48,
+        hard_reset=False,
+        max_steps=2,
+        progress=False,
+    )
+    assert set(info["per_group"]) == {"mv_000", "mv_015"}
+    assert info["overall"]["in_view_pc_success"] == 0.0
+    assert info["overall"]["cross_view_pc_success"] == 0.0
+    table = (tmp_path / "mvbench_table.txt").read_text()
+    assert "In-view" in table and "Cross-view" in table
+    assert (tmp_path / "mvbench_polar.png").stat().st_size > 1000
+    episode = info["per_episode"][1]
+    assert episode["camera_map"] == {"agentview": "mv_015"}
+
+
+def test_a_checkpoint_missing_files_is_refused(tmp_path):
+    with pytest.raises(ValueError, match=r"is missing config\.json, model\.safetensors"):
+        evaluate_libero(tmp_path, tmp_path / "out", tasks=[0], init_states=[0], seeds=[0])
