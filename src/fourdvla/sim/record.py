@@ -93,27 +93,32 @@ def render_states(env, states: np.ndarray) -> tuple[dict[str, dict[str, np.ndarr
     return stacked, np.stack(proprio)
 
 
-def record(job: RecordJob, env=None, store=None) -> dict:
-    """Record one episode (skipped if the store has it). Returns a summary dict."""
-    from fourdvla.data.store import Episode, EpisodeStore
+def make_env(job: RecordJob):
+    """The simulator a job needs: its cameras plus the rig views it asks for."""
     from fourdvla.sim.env import LiberoEnv
     from fourdvla.sim.rig import LIBERO_TABLETOP_RIG
+
+    rig = LIBERO_TABLETOP_RIG.cameras(job.rig) if job.rig else []
+    return LiberoEnv(
+        job.suite,
+        job.task,
+        cameras=tuple(job.cameras) + tuple(spec.name for spec in rig),
+        extra_cameras=rig,
+        height=job.height,
+        width=job.width,
+        hard_reset=False,
+    )
+
+
+def record(job: RecordJob, env=None, store=None) -> dict:
+    """Record one episode (skipped if the store has it). ``env`` must be ``make_env(job)``'s
+    kind; one is made when not given. Returns a summary dict."""
+    from fourdvla.data.store import Episode, EpisodeStore
 
     store = store or EpisodeStore(job.out, create=True)
     if job.name in store:
         return {"name": job.name, "skipped": True}
-    rig = LIBERO_TABLETOP_RIG.cameras(job.rig) if job.rig else []
-    cameras = tuple(job.cameras) + tuple(spec.name for spec in rig)
-    if env is None:
-        env = LiberoEnv(
-            job.suite,
-            job.task,
-            cameras=cameras,
-            extra_cameras=rig,
-            height=job.height,
-            width=job.width,
-            hard_reset=False,
-        )
+    env = env or make_env(job)
     states, actions, success = rollout(env, job)
     if not success and job.actions is None and not job.keep_failed:
         return {
@@ -151,11 +156,9 @@ def record(job: RecordJob, env=None, store=None) -> dict:
 
 
 def _worker(jobs: Sequence[RecordJob], queue) -> None:
-    """Record jobs in this process, reusing one env per task (created here: EGL contexts do not
-    survive a fork)."""
+    """Record jobs in this process, reusing one env per task and cameras (made here: EGL
+    contexts do not survive a fork)."""
     from fourdvla.data.store import EpisodeStore
-    from fourdvla.sim.env import LiberoEnv
-    from fourdvla.sim.rig import LIBERO_TABLETOP_RIG
 
     env, key, store = None, None, None
     for job in jobs:
@@ -164,20 +167,11 @@ def _worker(jobs: Sequence[RecordJob], queue) -> None:
             if job.name in store:
                 queue.put({"name": job.name, "skipped": True})
                 continue
-            if key != (job.suite, job.task):
+            wanted = (job.suite, job.task, job.cameras, job.rig, job.height, job.width)
+            if key != wanted:
                 if env is not None:
                     env.close()
-                rig = LIBERO_TABLETOP_RIG.cameras(job.rig) if job.rig else []
-                env = LiberoEnv(
-                    job.suite,
-                    job.task,
-                    cameras=tuple(job.cameras) + tuple(s.name for s in rig),
-                    extra_cameras=rig,
-                    height=job.height,
-                    width=job.width,
-                    hard_reset=False,
-                )
-                key = (job.suite, job.task)
+                env, key = make_env(job), wanted
             queue.put(record(job, env, store))
         except Exception as exc:  # noqa: BLE001 - one bad episode must not stop the others
             queue.put({"name": job.name, "error": f"{type(exc).__name__}: {exc}"})
