@@ -214,6 +214,10 @@ class LiberoEnv:
             self.bddl_file,
             robots=["Panda"],
             controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
+            # As LIBERO's own ControlEnv / OffScreenRenderEnv: the env classes default to
+            # robosuite's 0.02 rad joint noise, which the controller's goal keeps through the wait
+            # steps, so the hand would start somewhere else after every seeded reset.
+            initialization_noise=None,
             use_camera_obs=False,  # cameras are rendered on demand, only those asked for
             has_renderer=False,
             has_offscreen_renderer=bool(self.cameras),

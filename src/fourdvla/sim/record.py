@@ -60,7 +60,8 @@ def rollout(env, job: RecordJob) -> tuple[np.ndarray, np.ndarray, bool]:
     if job.actions is None:
         from fourdvla.sim.expert import expert_for_task
 
-        expert = expert_for_task(env)
+        expert = expert_for_task(env.suite, env.task_index, env.raw)
+        expert.reset(env.raw)  # after the wait steps: the objects have settled
     states, actions = [], []
     success = False
     for t in range(env.max_steps):
