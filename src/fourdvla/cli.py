@@ -306,6 +306,30 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    """Serve a checkpoint over websocket (openpi protocol) and HTTP."""
+    import os
+
+    import torch
+
+    from fourdvla.model import FourDVLA
+    from fourdvla.serve.server import ServeConfig, serve
+
+    config = ServeConfig(
+        host=args.host,
+        port=args.port,
+        api_key=args.api_key or os.environ.get("FOURDVLA_API_KEY"),
+        max_batch=args.max_batch,
+        max_wait_ms=args.max_wait_ms,
+        max_message_bytes=args.max_message_mb << 20,
+        max_image_side=args.max_image_side,
+    )
+    dtype = getattr(torch, args.dtype) if args.dtype else None
+    model = FourDVLA.from_pretrained(args.checkpoint, dtype=dtype, device=args.device)
+    serve(model, config)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fourdvla", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -415,6 +439,21 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--no-spatial", action="store_true", help="without the 3D embedding")
     demo.set_defaults(run=_demo)
+
+    sv = commands.add_parser("serve", help="serve a checkpoint to robots (websocket + HTTP)")
+    sv.add_argument("checkpoint")
+    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument("--port", type=int, default=8000)
+    sv.add_argument(
+        "--api-key", help="required to bind a non-loopback address (or set FOURDVLA_API_KEY)"
+    )
+    sv.add_argument("--max-batch", type=int, default=8)
+    sv.add_argument("--max-wait-ms", type=float, default=5.0)
+    sv.add_argument("--max-message-mb", type=int, default=32)
+    sv.add_argument("--max-image-side", type=int, default=2048)
+    sv.add_argument("--device", default=None, help="e.g. cuda (default: where it loads)")
+    sv.add_argument("--dtype", choices=["float32", "bfloat16"], default=None)
+    sv.set_defaults(run=_serve)
     return parser
 
 

@@ -98,6 +98,15 @@ class FourDVLAPolicy:
 
     @torch.no_grad()
     def step(self, observation: dict) -> np.ndarray:
+        """One observation -> one action (or chunk): ``finish(predict([prepare(obs)])[0])``."""
+        sample = self.prepare(observation)
+        return self.finish(predict(self.model, [sample])[0])
+
+    @torch.no_grad()
+    def prepare(self, observation: dict) -> Sample:
+        """Validate the observation, take its frame into the window (encoding its history view
+        once) and build the model input for this step. Raises ValueError, leaving the episode
+        untouched, when the observation breaks the contract."""
         cfg = self.config
         obs = validate_observation(observation, cfg.views)
         cameras = obs["cameras"]
@@ -108,19 +117,27 @@ class FourDVLAPolicy:
         self.last_offsets = offsets
         # Cached frames carry vision features; uncached ones carry pixels the model re-encodes.
         history = [self._frames[j].history for j in offsets[1:]]
-        sample = Sample(
+        return Sample(
             input_ids=self.processor.prompt_ids(obs["instruction"], len(history)),
             current=current,
             history=history,
             history_offsets=offsets[1:],
             timestep=self._timestep,
         )
-        inputs = self.processor.collate([sample]).to(self.model.device, self.model.dtype)
-        prediction = self.model(inputs).prediction[0].float().cpu().numpy()
-        self._timestep += 1
 
+    def finish(self, prediction: np.ndarray) -> np.ndarray:
+        """The model's (chunk, 7) normalised prediction -> the action(s) to execute."""
+        self._timestep += 1
         actions = prediction.copy()
         actions[:, GRIPPER] = (prediction[:, GRIPPER] > 0).astype(np.float32)  # sigmoid > 0.5
         if self.processor.normalizer is not None:
             actions = self.processor.normalizer.unnormalize(actions)
-        return actions[0] if cfg.chunk == 1 else actions
+        return actions[0] if self.config.chunk == 1 else actions
+
+
+@torch.no_grad()
+def predict(model: FourDVLA, samples: list[Sample]) -> list[np.ndarray]:
+    """One forward pass over samples from any number of episodes (the server batches several
+    robots' steps this way). Returns each sample's (chunk, 7) float32 prediction."""
+    inputs = model.processor.collate(samples).to(model.device, model.dtype)
+    return list(model(inputs).prediction.float().cpu().numpy())

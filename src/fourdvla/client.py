@@ -1,0 +1,86 @@
+"""A light client for ``fourdvla serve`` (numpy, msgpack, websockets; no torch).
+
+    from fourdvla.client import PolicyClient
+    client = PolicyClient("robot-gpu.local", 8000, api_key="...")
+    action = client.infer(observation)["actions"]     # the contract's observation dict
+    client.reset()                                     # a new episode
+
+It speaks the openpi protocol, so it also works with openpi servers, and ``infer`` returns the
+server's reply dict (``actions``, ``server_timing``).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from fourdvla.serve import wire
+
+
+class PolicyClient:
+    """A websocket connection to a policy server, one episode state on the server.
+
+    Args:
+        host / port: the server (``host`` may also be a ws:// or wss:// URI).
+        api_key: sent as ``Authorization: Api-Key <key>``; defaults to $FOURDVLA_API_KEY.
+        retries / retry_wait: connection attempts and seconds between them (a server that is
+            still loading its model refuses connections for a while).
+    """
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int | None = 8000,
+        api_key: str | None = None,
+        retries: int = 30,
+        retry_wait: float = 1.0,
+    ):
+        self.uri = host if host.startswith(("ws://", "wss://")) else f"ws://{host}"
+        if port is not None and not host.startswith(("ws://", "wss://")):
+            self.uri += f":{port}"
+        self.api_key = api_key if api_key is not None else os.environ.get("FOURDVLA_API_KEY")
+        self._connect(retries, retry_wait)
+
+    def _connect(self, retries: int, retry_wait: float) -> None:
+        from websockets.exceptions import InvalidStatus
+        from websockets.sync.client import connect
+
+        headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
+        last = None
+        for _ in range(max(1, retries)):
+            try:
+                self._ws = connect(
+                    self.uri, compression=None, max_size=None, additional_headers=headers
+                )
+                self.metadata = wire.unpack(self._ws.recv())
+                return
+            except InvalidStatus as exc:  # refused (e.g. a wrong key): retrying will not help
+                raise ConnectionRefusedError(f"{self.uri}: {exc}") from None
+            except OSError as exc:
+                last = exc
+                time.sleep(retry_wait)
+        raise ConnectionError(f"{self.uri}: no server after {retries} attempts ({last})")
+
+    def infer(self, observation: dict) -> dict:
+        """Send one observation; return the server's reply (``actions``, ``server_timing``)."""
+        self._ws.send(wire.pack(observation))
+        reply = self._ws.recv()
+        if isinstance(reply, str):
+            raise RuntimeError(f"policy server error: {reply}")
+        return wire.unpack(reply)
+
+    def reset(self) -> None:
+        """Start a new episode (the server forgets this connection's history)."""
+        self._ws.send(wire.pack({"reset": True}))
+        reply = self._ws.recv()
+        if isinstance(reply, str):
+            raise RuntimeError(f"policy server error: {reply}")
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,307 @@
+"""``fourdvla serve``: a policy server for real robots.
+
+- Websocket at ``/``, speaking the openpi policy-server protocol: on connect the server sends a
+  msgpack metadata dict; each request is a msgpack observation (the project's contract, numpy
+  arrays as in ``fourdvla.serve.wire``), each reply ``{"actions", "server_timing"}``; an error comes
+  back as a text frame, then the connection closes. A request ``{"reset": True}`` starts a new
+  episode on that connection (a new connection is one too).
+- ``POST /act`` in the OpenVLA style (json-numpy), for scripts: the observation plus an optional
+  ``session_id`` (episode state per id) and ``reset``; the reply is ``{"actions": ...}``.
+- ``GET /healthz`` answers ``OK``.
+
+Every websocket connection and every HTTP session id has its own ``FourDVLAPolicy``: its own
+window of frames, memory bank and cached history features. Steps that arrive together, from any
+sessions, are run as one batched forward pass (``max_batch``, ``max_wait_ms``). Bound to
+127.0.0.1 by default; any other address requires an API key, which every connection and request
+must present (``Authorization: Api-Key <key>``). Messages over ``max_message_bytes``, images
+over ``max_image_side`` pixels and observations that break the contract are answered with an
+error; they never disturb other sessions.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import threading
+import time
+import traceback
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from fastapi import Request, WebSocket
+
+from fourdvla.serve import wire
+
+LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1"}
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """Server settings. ``api_key`` is required unless ``host`` is a loopback address."""
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    api_key: str | None = None
+    max_batch: int = 8
+    max_wait_ms: float = 5.0
+    max_message_bytes: int = 32 << 20
+    max_image_side: int = 2048
+    max_http_sessions: int = 64
+
+    def __post_init__(self):
+        if self.host not in LOCAL_HOSTS and not self.api_key:
+            raise ValueError(
+                f"host: binding {self.host!r} exposes the robot to the network; pass an API key "
+                "(--api-key or FOURDVLA_API_KEY)"
+            )
+        if self.max_batch < 1 or self.max_wait_ms < 0:
+            raise ValueError("max_batch must be >= 1 and max_wait_ms >= 0")
+
+
+def check_sizes(observation, limit: int) -> None:
+    """Refuse images larger than ``limit`` pixels on a side before any work is done."""
+    cameras = observation.get("cameras") if isinstance(observation, dict) else None
+    if not isinstance(cameras, dict):
+        return  # the contract check names the problem
+    for name, camera in cameras.items():
+        if not isinstance(camera, dict):
+            continue
+        for key in ("rgb", "depth"):
+            value = camera.get(key)
+            if isinstance(value, np.ndarray) and value.ndim >= 2 and max(value.shape[:2]) > limit:
+                raise ValueError(
+                    f"cameras[{name!r}][{key!r}]: {value.shape[0]}x{value.shape[1]} is over the "
+                    f"server's limit of {limit} pixels a side"
+                )
+
+
+class Batcher:
+    """Runs the steps of many sessions: those waiting together share one forward pass.
+
+    The model runs on one worker thread, so the event loop keeps serving connections meanwhile.
+    """
+
+    def __init__(self, model, max_batch: int, max_wait_ms: float):
+        self.model = model
+        self.max_batch, self.max_wait = max_batch, max_wait_ms / 1e3
+        self.queue: asyncio.Queue | None = None
+        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fourdvla-model")
+        self.batch_sizes: list[int] = []
+
+    async def step(self, policy, observation) -> tuple[np.ndarray, dict]:
+        if self.queue is None:
+            self.queue = asyncio.Queue()
+            asyncio.get_running_loop().create_task(self._run())
+        future = asyncio.get_running_loop().create_future()
+        await self.queue.put((policy, observation, future, time.perf_counter()))
+        return await future
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            batch = [await self.queue.get()]
+            deadline = loop.time() + self.max_wait
+            while len(batch) < self.max_batch:
+                timeout = deadline - loop.time()
+                try:
+                    batch.append(await asyncio.wait_for(self.queue.get(), max(timeout, 0)))
+                except TimeoutError:
+                    break
+            results = await loop.run_in_executor(self.executor, self._forward, batch)
+            for (_, _, future, _), result in zip(batch, results, strict=True):
+                if future.done():
+                    continue
+                if isinstance(result, Exception):
+                    future.set_exception(result)
+                else:
+                    future.set_result(result)
+
+    def _forward(self, batch) -> list:
+        """Prepare each session's step (errors stay with their session), one forward, finish."""
+        from fourdvla.policy import predict
+
+        tick = time.perf_counter()
+        results: list = [None] * len(batch)
+        samples, owners = [], []
+        for i, (policy, observation, _, _) in enumerate(batch):
+            try:
+                samples.append(policy.prepare(observation))
+                owners.append(i)
+            except Exception as exc:  # noqa: BLE001 - the error goes back to that client only
+                results[i] = exc
+        prepared = time.perf_counter()
+        if samples:
+            try:
+                predictions = predict(self.model, samples)
+            except Exception as exc:  # noqa: BLE001
+                predictions = [exc] * len(samples)
+            done = time.perf_counter()
+            for i, prediction in zip(owners, predictions, strict=True):
+                if isinstance(prediction, Exception):
+                    results[i] = prediction
+                    continue
+                queued = batch[i][3]
+                timing = {
+                    "infer_ms": 1e3 * (done - prepared),
+                    "prepare_ms": 1e3 * (prepared - tick),
+                    "queue_ms": 1e3 * (tick - queued),
+                    "batch_size": len(samples),
+                }
+                results[i] = (batch[i][0].finish(prediction), timing)
+            self.batch_sizes.append(len(samples))
+        return results
+
+
+def metadata(model) -> dict:
+    cfg = model.config
+    return {
+        "server": "fourdvla",
+        "protocol": "openpi websocket (msgpack-numpy)",
+        "views": list(cfg.views),
+        "action": "[dx, dy, dz, droll, dpitch, dyaw, gripper], robot base frame, "
+        "gripper 0 open / 1 closed",
+        "action_shape": [7] if cfg.chunk == 1 else [cfg.chunk, 7],
+        "current_size": list(cfg.current_size),
+        "history_size": list(cfg.history_size),
+        "window": cfg.window,
+        "num_frames": cfg.num_frames,
+        "normalization": None
+        if model.processor.normalizer is None
+        else model.processor.normalizer.mode,
+        "reset": "send {'reset': True} to start a new episode on this connection",
+    }
+
+
+def create_app(model, config: ServeConfig):
+    """The FastAPI application serving ``model``. (FastAPI reads the endpoints' annotations, so
+    ``Request`` and ``WebSocket`` are imported at module level.)"""
+    import json_numpy
+    from fastapi import FastAPI, WebSocketDisconnect
+    from fastapi.responses import JSONResponse, PlainTextResponse, Response
+
+    from fourdvla.policy import FourDVLAPolicy
+
+    app = FastAPI(title="fourdvla policy server")
+    batcher = Batcher(model, config.max_batch, config.max_wait_ms)
+    info = metadata(model)
+    sessions: OrderedDict[str, FourDVLAPolicy] = OrderedDict()
+    lock = threading.Lock()
+    app.state.batcher = batcher
+
+    def authorised(headers) -> bool:
+        if not config.api_key:
+            return True
+        given = headers.get("authorization", "")
+        return hmac.compare_digest(given.encode(), f"Api-Key {config.api_key}".encode())
+
+    @app.get("/healthz")
+    async def healthz():
+        return PlainTextResponse("OK")
+
+    @app.websocket("/")
+    async def websocket(ws: WebSocket):
+        if not authorised(ws.headers):
+            await ws.close(code=1008, reason="missing or wrong API key")
+            return
+        await ws.accept()
+        policy = FourDVLAPolicy(model)
+        await ws.send_bytes(wire.pack(info))
+        while True:
+            try:
+                message = await ws.receive()
+            except WebSocketDisconnect:
+                return
+            if message["type"] == "websocket.disconnect":
+                return
+            try:
+                data = message.get("bytes")
+                if data is None:
+                    raise wire.WireError("expected a binary msgpack message, got text")
+                observation = wire.unpack(data, config.max_message_bytes)
+                if isinstance(observation, dict) and observation.get("reset"):
+                    policy.reset()
+                    if "cameras" not in observation:
+                        await ws.send_bytes(wire.pack({"reset": True}))
+                        continue
+                check_sizes(observation, config.max_image_side)
+                actions, timing = await batcher.step(policy, observation)
+                await ws.send_bytes(wire.pack({"actions": actions, "server_timing": timing}))
+            except Exception as exc:  # noqa: BLE001 - errors go to this client; others carry on
+                text = f"{type(exc).__name__}: {exc}"
+                if not isinstance(exc, ValueError):
+                    text += "\n" + traceback.format_exc(limit=3)
+                try:
+                    await ws.send_text(text)
+                    await ws.close(code=1011 if not isinstance(exc, ValueError) else 1003)
+                except Exception:  # noqa: BLE001 - the client may be gone already
+                    pass
+                return
+
+    @app.post("/act")
+    async def act(request: Request):
+        if not authorised(request.headers):
+            return JSONResponse({"error": "missing or wrong API key"}, status_code=401)
+        size = int(request.headers.get("content-length") or 0)
+        if size > config.max_message_bytes:
+            return JSONResponse(
+                {"error": f"body of {size} bytes is over the limit"}, status_code=413
+            )
+        try:
+            body = await request.body()
+            if len(body) > config.max_message_bytes:
+                raise ValueError(f"body of {len(body)} bytes is over the limit")
+            payload = json_numpy.loads(body)
+            if not isinstance(payload, dict):
+                raise ValueError("body must be a JSON object")
+            observation = _from_http(payload, model.config.views)
+            session = str(payload.get("session_id", "default"))
+            with lock:
+                policy = sessions.pop(session, None) or FourDVLAPolicy(model)
+                sessions[session] = policy  # most recently used last
+                while len(sessions) > config.max_http_sessions:
+                    sessions.popitem(last=False)
+            if payload.get("reset"):
+                policy.reset()
+            check_sizes(observation, config.max_image_side)
+            actions, timing = await batcher.step(policy, observation)
+        except Exception as exc:  # noqa: BLE001 - a bad request is answered, never fatal
+            status = 400 if isinstance(exc, ValueError) else 500
+            return JSONResponse({"error": f"{type(exc).__name__}: {exc}"}, status_code=status)
+        return Response(
+            json_numpy.dumps({"actions": actions, "server_timing": timing}),
+            media_type="application/json",
+        )
+
+    return app
+
+
+def _from_http(payload: dict, views) -> dict:
+    """The contract observation from a /act body: either the contract's own form
+    (``instruction`` + ``cameras``), or OpenVLA's flat form for one view (``image`` plus
+    ``depth``, ``K``, ``cam_to_base`` and ``instruction``)."""
+    if "cameras" in payload:
+        return {k: payload[k] for k in ("instruction", "cameras", "state") if k in payload}
+    if "image" in payload:
+        if len(views) != 1:
+            raise ValueError(f"image: this model needs cameras {list(views)}; send 'cameras'")
+        camera = {"rgb": payload["image"]}
+        for key in ("depth", "K", "cam_to_base"):
+            if key in payload:
+                camera[key] = payload[key]
+        return {"instruction": payload.get("instruction"), "cameras": {views[0]: camera}}
+    raise ValueError("body: needs 'cameras' (or 'image' for a one-view model) and 'instruction'")
+
+
+def serve(model, config: ServeConfig) -> None:
+    """Run the server until interrupted."""
+    import uvicorn
+
+    uvicorn.run(
+        create_app(model, config),
+        host=config.host,
+        port=config.port,
+        ws_max_size=config.max_message_bytes,
+        log_level="info",
+    )

@@ -1,0 +1,123 @@
+"""The wire format of the openpi policy server: msgpack with numpy arrays, never pickle.
+
+An array travels as ``{"__ndarray__": True, "data": bytes, "dtype": str, "shape": list}`` and a
+numpy scalar as ``{"__npgeneric__": True, "data": value, "dtype": str}``, as in
+``openpi_client.msgpack_numpy``, so openpi clients and this project's client talk to the server
+unchanged. Decoding here is strict, because the bytes come from the network: only numeric and
+boolean dtypes (object, void and other kinds would read pointers or arbitrary records from the
+buffer), data length equal to shape x itemsize, bounded sizes and nesting. Anything else is a
+``WireError`` (a ValueError), never a crash. Needs only numpy and msgpack (no torch).
+"""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+
+ALLOWED_KINDS = "biuf"  # bool, signed and unsigned integers, floats
+MAX_DIMS = 8
+
+
+class WireError(ValueError):
+    """A message that cannot be decoded; the text says why."""
+
+
+def _encode(obj):
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in ALLOWED_KINDS:
+            raise WireError(f"cannot send arrays of dtype {obj.dtype}")
+        return {
+            b"__ndarray__": True,
+            b"data": np.ascontiguousarray(obj).tobytes(),
+            b"dtype": obj.dtype.str,
+            b"shape": list(obj.shape),
+        }
+    if isinstance(obj, np.generic):
+        if obj.dtype.kind not in ALLOWED_KINDS:
+            raise WireError(f"cannot send scalars of dtype {obj.dtype}")
+        return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    raise WireError(f"cannot send {type(obj).__name__}")
+
+
+def pack(obj) -> bytes:
+    """Encode dicts, lists, strings, numbers, bytes and numpy arrays / scalars."""
+    return msgpack.packb(obj, default=_encode, use_bin_type=True)
+
+
+def _dtype(value) -> np.dtype:
+    if isinstance(value, bytes):
+        value = value.decode("ascii", errors="replace")
+    if not isinstance(value, str):
+        raise WireError("array dtype must be a string")
+    try:
+        dtype = np.dtype(value)
+    except TypeError:
+        raise WireError(f"unknown dtype {value!r}") from None
+    if dtype.kind not in ALLOWED_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+        raise WireError(f"refused dtype {value!r}: only bool, integer and float arrays")
+    return dtype
+
+
+def _decode(obj: dict):
+    keys = set(obj)
+    if b"__ndarray__" in keys or "__ndarray__" in keys:
+        get = {k.decode() if isinstance(k, bytes) else k: v for k, v in obj.items()}
+        dtype = _dtype(get.get("dtype"))
+        shape, data = get.get("shape"), get.get("data")
+        if not isinstance(data, bytes):
+            raise WireError("array data must be bytes")
+        if (
+            not isinstance(shape, (list, tuple))
+            or len(shape) > MAX_DIMS
+            or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)
+        ):
+            raise WireError(f"bad array shape {shape!r}")
+        if math.prod(shape) * dtype.itemsize != len(data):
+            raise WireError(
+                f"array data has {len(data)} bytes, shape {list(shape)} of {dtype} needs "
+                f"{math.prod(shape) * dtype.itemsize}"
+            )
+        return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+    if b"__npgeneric__" in keys or "__npgeneric__" in keys:
+        get = {k.decode() if isinstance(k, bytes) else k: v for k, v in obj.items()}
+        dtype, value = _dtype(get.get("dtype")), get.get("data")
+        if not isinstance(value, (bool, int, float)):
+            raise WireError("scalar data must be a number")
+        try:
+            return dtype.type(value)
+        except (OverflowError, ValueError, TypeError) as exc:
+            raise WireError(f"bad scalar: {exc}") from None
+    return {
+        k.decode("utf-8", errors="replace") if isinstance(k, bytes) else k: v
+        for k, v in obj.items()
+    }
+
+
+def unpack(data: bytes, max_bytes: int = 64 << 20):
+    """Decode one message; WireError on anything malformed or larger than ``max_bytes``."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError("expected a binary message")
+    if len(data) > max_bytes:
+        raise WireError(f"message of {len(data)} bytes is over the limit of {max_bytes}")
+    try:
+        return msgpack.unpackb(
+            bytes(data),
+            object_hook=_decode,
+            raw=False,
+            strict_map_key=False,
+        )
+    except WireError:
+        raise
+    except (
+        msgpack.exceptions.ExtraData,
+        msgpack.exceptions.FormatError,
+        msgpack.exceptions.StackError,
+        ValueError,
+        TypeError,
+        OverflowError,
+        RecursionError,
+        MemoryError,
+    ) as exc:
+        raise WireError(f"malformed message: {type(exc).__name__}: {exc}") from None
