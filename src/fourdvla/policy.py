@@ -4,11 +4,13 @@ The policy keeps the last ``window`` frames of the episode. Each step it runs th
 sampler (memory bank sampling by default) over their phi features and feeds the current views
 plus the kept history frames to the model.
 
-With ``cache_history=True`` (the default) each frame's history inputs are computed once, when the
-frame arrives: its primary view is resized to the history resolution, encoded by the frozen
-vision tower, and its phi features stored; later steps reuse them, so a step encodes only the new
-frame. ``cache_history=False`` keeps the images and re-encodes every kept history frame at every
-step (the naive way); both give the same actions.
+With ``cache_history=True`` (the default) each frame's history inputs are computed once: its
+primary view is resized to the history resolution and its phi features stored when it arrives,
+and it is encoded by the frozen vision tower once, right after the step that brought it (a frame
+is never history in its own step, so the encode is off that step's critical path; the server
+sends the action first and batches these encodes over sessions). Later steps reuse them, so a
+step encodes only the new frame. ``cache_history=False`` keeps the images and re-encodes every
+kept history frame at every step (the naive way); both give the same actions.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ class _Frame:
     timestep: int
     phi: np.ndarray
     history: ViewInputs | None  # primary view at the history resolution (None if k = 1)
+    pending: bool = False  # cached, but its vision features are not computed yet
 
 
 class FourDVLAPolicy:
@@ -75,20 +78,22 @@ class FourDVLAPolicy:
 
     def _new_frame(self, camera: dict) -> _Frame:
         cfg = self.config
-        history = None
-        phi = None
-        vision_phi = self.phi is None and cfg.phi == "vision"
+        history, phi, pending = None, None, False
         if cfg.num_frames > 1:
             history = self.processor.view(camera, cfg.history_size)
-            if self.cache_history or vision_phi:
+            if self.phi is None and cfg.phi == "vision":  # phi needs the features right away
                 features = self._encode(history)
-                if vision_phi:
-                    phi = features.float().mean(dim=0).cpu().numpy()
+                phi = features.float().mean(dim=0).cpu().numpy()
                 if self.cache_history:
                     history = ViewInputs(history.points, history.point_mask, features=features)
+            else:
+                pending = self.cache_history
         if phi is None:
             phi = (self.phi or thumbnail_phi)(camera["rgb"])
-        return _Frame(timestep=self._timestep, phi=phi, history=history)
+        return _Frame(timestep=self._timestep, phi=phi, history=history, pending=pending)
+
+    def pending_frames(self) -> list[_Frame]:
+        return [f for f in self._frames if f.pending]
 
     def _select(self) -> list[int]:
         k = self.config.num_frames
@@ -100,7 +105,9 @@ class FourDVLAPolicy:
     def step(self, observation: dict) -> np.ndarray:
         """One observation -> one action (or chunk): ``finish(predict([prepare(obs)])[0])``."""
         sample = self.prepare(observation)
-        return self.finish(predict(self.model, [sample])[0])
+        prediction = predict(self.model, [sample])[0]
+        encode_pending(self.model, [self])
+        return self.finish(prediction)
 
     @torch.no_grad()
     def prepare(self, observation: dict) -> Sample:
@@ -109,6 +116,7 @@ class FourDVLAPolicy:
         untouched, when the observation breaks the contract."""
         cfg = self.config
         obs = validate_observation(observation, cfg.views)
+        encode_pending(self.model, [self])  # normally done already, right after the last step
         cameras = obs["cameras"]
         current = [self.processor.view(cameras[name], cfg.current_size) for name in cfg.views]
         self._frames.appendleft(self._new_frame(cameras[cfg.views[0]]))  # index j = offset j
@@ -133,6 +141,20 @@ class FourDVLAPolicy:
         if self.processor.normalizer is not None:
             actions = self.processor.normalizer.unnormalize(actions)
         return actions[0] if self.config.chunk == 1 else actions
+
+
+@torch.no_grad()
+def encode_pending(model: FourDVLA, policies: list[FourDVLAPolicy]) -> None:
+    """Encode the newly arrived frames of ``policies`` (any number of episodes) in one vision
+    tower pass and store their features in the frames' caches."""
+    frames = [f for p in policies for f in p.pending_frames()]
+    if not frames:
+        return
+    pixels = torch.stack([f.history.pixels for f in frames]).to(model.device, model.dtype)
+    features = model.encode_images(pixels)
+    for frame, feature in zip(frames, features, strict=True):
+        frame.history = ViewInputs(frame.history.points, frame.history.point_mask, features=feature)
+        frame.pending = False
 
 
 @torch.no_grad()

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from fastapi import Request, WebSocket
 
+from fourdvla.policy import encode_pending
 from fourdvla.serve import wire
 
 LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1"}
@@ -117,6 +118,10 @@ class Batcher:
                     future.set_exception(result)
                 else:
                     future.set_result(result)
+            # The replies go out now; the new frames' history encodes (needed from each
+            # session's next step on) run meanwhile, batched, before the next batch.
+            policies = list({id(p): p for p, *_ in batch}.values())
+            await loop.run_in_executor(self.executor, encode_pending, self.model, policies)
 
     def _forward(self, batch) -> list:
         """Prepare each session's step (errors stay with their session), one forward, finish."""
