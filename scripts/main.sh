@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# The main job: set up .venv, then run the policy end to end on synthetic RGB-D input.
+# The main job: set up .venv, then the demo: scripted LIBERO demonstrations with RGB-D and
+# calibration -> train the tiny 4D-VLA -> closed-loop success on held-out init states.
+# Options go to `fourdvla demo` (e.g. --quick for a smoke run, --out DIR).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-scripts/setup.sh
-.venv/bin/fourdvla smoke "$@"
+scripts/setup.sh sim,train
+.venv/bin/fourdvla demo "$@"

@@ -123,6 +123,11 @@ def train(
             f"{accelerator.num_processes} processes"
         )
     set_seed(recipe.seed)
+    if not torch.cuda.is_available():
+        # On CPU the loader workers and the training processes share the cores; more torch
+        # threads than free cores make every matmul wait on a descheduled thread.
+        cores = (os.cpu_count() or 1) // accelerator.num_processes
+        torch.set_num_threads(max(1, cores - recipe.num_workers))
 
     store = EpisodeStore(data)
     model = build_model(recipe)
