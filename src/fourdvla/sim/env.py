@@ -18,7 +18,9 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +58,16 @@ def _configure_renderer() -> None:
 
 
 _configure_renderer()
+# Environments still open, closed at interpreter exit before robosuite terminates the EGL
+# display (otherwise their GL contexts are freed after it, which prints EGL errors). The hook
+# is registered after the first environment exists: atexit runs hooks last-in first-out and
+# robosuite registers its own when it creates the first context.
+_OPEN: weakref.WeakSet = weakref.WeakSet()
+
+
+def _close_open_envs() -> None:
+    for env in list(_OPEN):
+        env.close()
 
 
 @dataclass(frozen=True)
@@ -232,7 +244,10 @@ class LiberoEnv:
         if unknown:
             raise ValueError(f"cameras: unknown {unknown}; the scene has {sorted(known)}")
         self.steps = 0
-        self._last = {}
+        if not _OPEN:
+            atexit.unregister(_close_open_envs)
+            atexit.register(_close_open_envs)
+        _OPEN.add(self)
 
     # ---------------------------------------------------------------------------------- frames
 
@@ -396,4 +411,11 @@ class LiberoEnv:
         self.sim.forward()
 
     def close(self) -> None:
+        # Free the GL context while EGL is still up: left to the interpreter's exit, robosuite
+        # frees it after EGL has gone and prints an (harmless) error.
+        context = getattr(self.sim, "_render_context_offscreen", None)
+        if context is not None:
+            context.gl_ctx.free()
+            self.sim._render_context_offscreen = None
         self.raw.close()
+        _OPEN.discard(self)
