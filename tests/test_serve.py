@@ -1,6 +1,8 @@
 """The policy server against real peers: openpi-client from PyPI, this project's client, HTTP."""
 
 import socket
+import subprocess
+import sys
 import threading
 import time
 
@@ -328,3 +330,13 @@ def test_decoder_never_crashes_on_structured_input(message):
             stack += list(item.values())
         elif isinstance(item, list):
             stack += item
+
+
+def test_client_imports_without_torch():
+    """The robot side installs the client without torch: importing it must not load torch."""
+    code = (
+        "import sys, fourdvla.client; "
+        "heavy = [m for m in ('torch', 'transformers') if m in sys.modules]; "
+        "assert not heavy, heavy"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
