@@ -8,7 +8,7 @@ from helpers import small_model
 
 from fourdvla.data.dataset import EpisodeDataset
 from fourdvla.data.store import Episode, EpisodeError, EpisodeReader, EpisodeStore
-from fourdvla.geometry import backproject
+from fourdvla.geometry import backproject, crop_box
 from fourdvla.normalize import ActionNormalizer
 from fourdvla.sampling import memory_bank_sample, thumbnail_phi
 from fourdvla.synthetic import synthetic_episode
@@ -155,11 +155,23 @@ def test_dataset_samples(store):
 
 
 def test_random_crop_keeps_the_geometry(store):
-    model = small_model(num_frames=1)
+    model = small_model(num_frames=1, crop_area=0.81)
     dataset = EpisodeDataset(store, model.processor, augment=True)
     plain = EpisodeDataset(store, model.processor, augment=False)
     a, b = dataset[3].current[0], plain[3].current[0]
-    assert not torch.equal(a.pixels, b.pixels)  # cropped
+    assert not torch.equal(a.pixels, b.pixels)  # a random box, not the centre one
+    # Without augmentation the sample is what the policy sees at inference: the centre box
+    # (90% of each side here), K shifted by it.
+    name, t = plain.locate(3)
+    frame = store.open(name).frame("agentview", t)
+    inference = model.processor.view(frame, model.config.current_size)
+    assert torch.equal(b.pixels, inference.pixels) and torch.equal(b.points, inference.points)
+    H, W = frame["rgb"].shape[:2]
+    top, left, h, w = crop_box(H, W, 0.81)
+    assert (h, w) == (round(0.9 * H), round(0.9 * W))
+    assert (top, left) == ((H - h) // 2, (W - w) // 2)
+    whole = small_model(num_frames=1).processor.view(frame, model.config.current_size)
+    assert not torch.equal(whole.pixels, inference.pixels)
     assert torch.equal(dataset[3].current[0].pixels, a.pixels)  # deterministic per epoch
     dataset.set_epoch(1)
     assert not torch.equal(dataset[3].current[0].pixels, a.pixels)

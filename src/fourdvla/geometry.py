@@ -234,6 +234,17 @@ def resize_rgbd(rgb, depth, K, size: tuple[int, int]):
     return resize_rgb(rgb, size), resize_depth(depth, size), resize_intrinsics(K, src, size)
 
 
+def crop_box(height: int, width: int, area: float, rng=None) -> tuple[int, int, int, int]:
+    """(top, left, height, width) in pixels of a box covering ``area`` of a height x width image
+    with the image's aspect ratio: centred, or at a random place drawn from the numpy Generator
+    ``rng`` (OpenVLA's random crop)."""
+    side = math.sqrt(area)
+    h, w = max(1, round(height * side)), max(1, round(width * side))
+    if rng is None:
+        return (height - h) // 2, (width - w) // 2, h, w
+    return int(rng.integers(0, height - h + 1)), int(rng.integers(0, width - w + 1)), h, w
+
+
 def crop_rgbd(rgb, depth, K, top: int, left: int, height: int, width: int):
     """Crop an RGB-D view to the box with corner (top, left) and the given size, in pixels."""
     H, W = rgb.shape[-3:-1]

@@ -9,15 +9,14 @@ One sample is one step t of one episode, in the model's input form (``fourdvla.m
 - patch points and masks (from depth, K and cam_to_base), the offsets, the prompt;
 - the normalised action targets a_t .. a_{t+chunk-1} (the last action repeats past the end).
 
-Augmentation (training only): OpenVLA's random crop, a square-ratio crop covering ``crop_area``
-of the image at a random place, then resized to the model's resolution; K is shifted with the
-crop so the 3D points stay right. One crop box per camera per sample, shared by that camera's
-history frames.
+Augmentation (training only): OpenVLA's random crop, a box covering ``config.crop_area`` of the
+image at a random place, then resized to the model's resolution; K is shifted with the crop so the
+3D points stay right. One crop box per camera per sample, shared by that camera's history frames.
+Without augmentation the processor takes the centre box, as at inference.
 """
 
 from __future__ import annotations
 
-import math
 from collections import OrderedDict
 from collections.abc import Sequence
 
@@ -25,7 +24,7 @@ import numpy as np
 import torch
 
 from fourdvla.data.store import EpisodeError, EpisodeReader, EpisodeStore
-from fourdvla.geometry import crop_rgbd
+from fourdvla.geometry import crop_box
 from fourdvla.model.processor import FourDVLAProcessor, Sample
 from fourdvla.normalize import ActionNormalizer
 from fourdvla.sampling import memory_bank_sample, uniform_sample
@@ -42,8 +41,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
             ``normalization`` is given.
         normalization: "bounds_q99" (fine-tuning, statistics of this store) or "droid_scale"
             (pretraining); None keeps the processor's normalizer (or bounds_q99 if it has none).
-        augment: random crops (training) or none (evaluation).
-        crop_area: fraction of the image area the random crop keeps.
+        augment: random crops (training) or the centre crop of inference (evaluation).
         episodes: names to use (default all); seed: seeds the augmentation.
 
     Episodes that lack a configured view or fail to open are skipped and listed in
@@ -56,16 +54,13 @@ class EpisodeDataset(torch.utils.data.Dataset):
         processor: FourDVLAProcessor,
         normalization: str | None = None,
         augment: bool = False,
-        crop_area: float = 0.9,
         episodes: Sequence[str] | None = None,
         seed: int = 0,
     ):
         self.store = store if isinstance(store, EpisodeStore) else EpisodeStore(store)
         self.processor = processor
         self.config = processor.config
-        if not 0 < crop_area <= 1:
-            raise ValueError(f"crop_area: must be in (0, 1], got {crop_area}")
-        self.augment, self.crop_area, self.seed = augment, crop_area, seed
+        self.augment, self.seed = augment, seed
         if normalization is not None or processor.normalizer is None:
             mode = normalization or "bounds_q99"
             stats = self.store.action_statistics() if mode == "bounds_q99" else None
@@ -136,31 +131,22 @@ class EpisodeDataset(torch.utils.data.Dataset):
         phi = self._phi[key]
         return memory_bank_sample(phi[t - np.arange(n)], cfg.num_frames)
 
-    def _crop_box(self, rng: np.random.Generator, height: int, width: int):
-        side = math.sqrt(self.crop_area)
-        h, w = max(1, round(height * side)), max(1, round(width * side))
-        return int(rng.integers(0, height - h + 1)), int(rng.integers(0, width - w + 1)), h, w
-
-    def _view(self, frame: dict, size, box) -> object:
-        if box is not None:
-            rgb, depth, K = crop_rgbd(frame["rgb"], frame["depth"], frame["K"], *box)
-            frame = {**frame, "rgb": rgb, "depth": depth, "K": K}
-        return self.processor.view(frame, size)
-
     def __getitem__(self, index: int) -> Sample:
         cfg = self.config
         name, t = self.locate(index)
         reader = self._reader(name)
         rng = np.random.default_rng([self.seed, self._epoch, index])
         boxes = {
-            view: self._crop_box(rng, *reader.image_size(view)) if self.augment else None
+            view: crop_box(*reader.image_size(view), cfg.crop_area, rng) if self.augment else None
             for view in cfg.views
         }
-        current = [self._view(reader.frame(v, t), cfg.current_size, boxes[v]) for v in cfg.views]
+        current = [
+            self.processor.view(reader.frame(v, t), cfg.current_size, boxes[v]) for v in cfg.views
+        ]
         offsets = self.history_offsets(name, t) if cfg.num_frames > 1 else [0]
         primary = cfg.views[0]
         history = [
-            self._view(reader.frame(primary, t - j), cfg.history_size, boxes[primary])
+            self.processor.view(reader.frame(primary, t - j), cfg.history_size, boxes[primary])
             for j in offsets[1:]
         ]
         steps = np.minimum(t + np.arange(cfg.chunk), len(reader) - 1)

@@ -115,6 +115,10 @@ class FourDVLAConfig:
         spatial_hidden / fourier_bands: the embedding MLP's width and its number of Fourier
             frequency bands (0 = raw coordinates).
         min_valid_fraction: a patch with fewer valid depth pixels gets no 3D embedding.
+        crop_area: fraction of each image's area the model sees, with a square-ratio box: the
+            training augmentation crops a random box of this area, inference and evaluation the
+            centre box (OpenVLA's convention, 0.9 there), so both see objects at one scale; 1 = the
+            whole image.
         temporal: "concat" (a learnable token before each frame, the paper's best), "additive"
             (learnable, added to the frame's tokens), "sinusoidal" (fixed, added), "absolute"
             (learnable, added, indexed by the frame's absolute step), or "none".
@@ -138,6 +142,7 @@ class FourDVLAConfig:
     spatial_hidden: int = 256
     fourier_bands: int = 8
     min_valid_fraction: float = 0.1
+    crop_area: float = 1.0
     temporal: str = "concat"
     max_timestep: int = 1024
     chunk: int = 1
@@ -170,6 +175,8 @@ class FourDVLAConfig:
                 raise ValueError(f"{name}: {getattr(self, name)!r} is not one of {allowed}")
         if self.chunk < 1:
             raise ValueError(f"chunk: must be >= 1, got {self.chunk}")
+        if not 0.0 < self.crop_area <= 1.0:
+            raise ValueError(f"crop_area: must be in (0, 1], got {self.crop_area}")
         if not 0.0 <= self.min_valid_fraction <= 1.0:
             raise ValueError(
                 f"min_valid_fraction: must be in [0, 1], got {self.min_valid_fraction}"

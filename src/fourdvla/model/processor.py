@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fourdvla.geometry import patch_points, resize_rgbd
+from fourdvla.geometry import crop_box, crop_rgbd, patch_points, resize_rgbd
 from fourdvla.model.configuration import FourDVLAConfig
 from fourdvla.model.tokenizer import IM_END, IM_START, IMAGE_CONTEXT, IMAGE_END, IMAGE_START
 from fourdvla.normalize import ActionNormalizer
@@ -216,9 +216,19 @@ class FourDVLAProcessor:
     def _instruction(self, instruction: str) -> tuple[int, ...]:
         return tuple(self._encode(f"{instruction}{IM_END}\n{IM_START}assistant\n"))
 
-    def view(self, camera: dict, size: tuple[int, int]) -> ViewInputs:
-        """One validated contract camera -> model inputs at ``size`` (height, width)."""
-        rgb, depth, K = resize_rgbd(camera["rgb"], camera["depth"], camera["K"], size)
+    def view(
+        self, camera: dict, size: tuple[int, int], box: tuple[int, int, int, int] | None = None
+    ) -> ViewInputs:
+        """One validated contract camera -> model inputs at ``size`` (height, width).
+
+        The image is first cropped to ``box`` (top, left, height, width in pixels; training's
+        random crop) or, by default, to the centre box of ``config.crop_area``; K follows the crop
+        and the resize, so the patch points stay in the robot base frame."""
+        rgb, depth, K = camera["rgb"], camera["depth"], camera["K"]
+        box = box or crop_box(*rgb.shape[:2], self.config.crop_area)
+        if box != (0, 0, *rgb.shape[:2]):
+            rgb, depth, K = crop_rgbd(rgb, depth, K, *box)
+        rgb, depth, K = resize_rgbd(rgb, depth, K, size)
         points, mask = patch_points(
             torch.from_numpy(np.ascontiguousarray(depth)),
             torch.as_tensor(K),

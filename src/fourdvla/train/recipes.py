@@ -148,7 +148,8 @@ RECIPES = {
     ),
     # Section 4.3: k = 5 sequential frames in a window of 20, current 448 x 448, history
     # 224 x 224, q01/q99 normalisation, cosine schedule from 4e-5, batch 128, 20 epochs,
-    # lambda_d = 0, everything but the vision encoder trained.
+    # lambda_d = 0, everything but the vision encoder trained; OpenVLA's random crop (90% of
+    # the area) in training and its centre crop at inference.
     "libero-finetune": Recipe(
         name="libero-finetune",
         preset="internvl2.5-4b",
@@ -159,6 +160,7 @@ RECIPES = {
             "window": 20,
             "num_frames": 5,
             "lambda_d": 0.0,
+            "crop_area": 0.9,
         },
         normalization="bounds_q99",
         learning_rate=4e-5,
@@ -176,6 +178,7 @@ RECIPES = {
             "window": 10,
             "num_frames": 3,
             "lambda_d": 0.0,
+            "crop_area": 0.9,
         },
         normalization="bounds_q99",
         learning_rate=1e-3,
