@@ -111,3 +111,16 @@ def test_mvbench_layout(checkpoint, tmp_path):
 def test_a_checkpoint_missing_files_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"is missing config\.json, model\.safetensors"):
         evaluate_libero(tmp_path, tmp_path / "out", tasks=[0], init_states=[0], seeds=[0])
+
+
+def test_chunks_executed_open_loop(tmp_path):
+    checkpoint = tmp_path / "chunked"
+    small_model(views=("agentview",), chunk=3).save_pretrained(checkpoint)
+    common = dict(tasks=[0], init_states=[0], seeds=[0], height=32, width=32, hard_reset=False)
+    with pytest.raises(ValueError, match=r"execute: 4 must be in 1\.\.3"):
+        evaluate_libero(checkpoint, tmp_path / "bad", execute=4, **common)
+    info = evaluate_libero(
+        checkpoint, tmp_path / "eval", execute=3, max_steps=5, progress=False, **common
+    )
+    assert info["per_episode"][0]["steps"] == 5 and "error" not in info["per_episode"][0]
+    assert info["protocol"]["chunk_execution"].startswith("first 3 action(s)")

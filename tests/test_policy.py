@@ -48,6 +48,26 @@ def test_streaming_policy_equals_full_recomputation(episode):
         assert a[6] == float(prediction[6] > 0)
 
 
+def test_observed_frames_are_history_like_stepped_ones(episode):
+    """Executing a chunk open loop: frames taken with observe() enter the window as if stepped."""
+    model = small_model(views=VIEWS, chunk=3)
+    randomise_spatial_embedding(model)
+    calls = count_encoded_images(model)
+    stepped, observed = FourDVLAPolicy(model), FourDVLAPolicy(model)
+    for t, obs in enumerate(episode[:7]):
+        a = stepped.step(obs)
+        if t % 3 == 0:
+            b = observed.step(obs)
+            assert stepped.last_offsets == observed.last_offsets
+            np.testing.assert_allclose(a, b, atol=1e-6)
+        else:
+            before = len(calls)
+            observed.observe(obs)
+            assert sum(calls[before:]) <= 1  # at most the previous frame's history encode
+    with pytest.raises(ValueError):
+        observed.observe({"instruction": "x", "cameras": {}})
+
+
 def test_cached_steps_encode_only_the_new_frame(episode):
     model = small_model(views=VIEWS)
     calls = count_encoded_images(model)

@@ -264,6 +264,7 @@ def _eval(args: argparse.Namespace) -> int:
         "width": args.size,
         "hard_reset": not args.soft_reset,
         "max_steps": args.max_steps,
+        "execute": args.execute,
         "tasks": parse_indices(args.tasks) if args.tasks else None,
     }
     if args.benchmark == "libero":
@@ -426,6 +427,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--workers", type=int, default=1)
     ev.add_argument("--size", type=int, default=256, help="render size in pixels")
     ev.add_argument("--max-steps", type=int, default=0, help="0: the suite's limit")
+    ev.add_argument(
+        "--execute",
+        type=int,
+        default=1,
+        help="actions of each predicted chunk to execute before re-planning (1..chunk)",
+    )
     ev.add_argument(
         "--soft-reset",
         action="store_true",

@@ -76,6 +76,9 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     report.mkdir(parents=True, exist_ok=True)
     timings = {}
 
+    overrides = [*settings.train_overrides, f"model.spatial={str(settings.spatial).lower()}"]
+    recipe = get_recipe("demo-cpu").override(overrides)
+
     tick = time.perf_counter()
     store = out / "episodes"
     jobs = [
@@ -84,7 +87,7 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
             settings.task,
             i,
             str(store),
-            cameras=("agentview",),
+            cameras=recipe.model_config().views,
             height=settings.size,
             width=settings.size,
         )
@@ -97,8 +100,6 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     timings["record_s"] = time.perf_counter() - tick
 
     tick = time.perf_counter()
-    overrides = [*settings.train_overrides, f"model.spatial={str(settings.spatial).lower()}"]
-    recipe = get_recipe("demo-cpu").override(overrides)
     run = out / ("run" if settings.spatial else "run_no_spatial")
     if not (run / "model" / "model.safetensors").exists():
         train(recipe, store, run, resume=latest_checkpoint(run) is not None, progress=progress)

@@ -115,11 +115,8 @@ class FourDVLAPolicy:
         once) and build the model input for this step. Raises ValueError, leaving the episode
         untouched, when the observation breaks the contract."""
         cfg = self.config
-        obs = validate_observation(observation, cfg.views)
-        encode_pending(self.model, [self])  # normally done already, right after the last step
-        cameras = obs["cameras"]
-        current = [self.processor.view(cameras[name], cfg.current_size) for name in cfg.views]
-        self._frames.appendleft(self._new_frame(cameras[cfg.views[0]]))  # index j = offset j
+        obs = self._take(observation)
+        current = [self.processor.view(obs["cameras"][v], cfg.current_size) for v in cfg.views]
 
         offsets = self._select()
         self.last_offsets = offsets
@@ -132,6 +129,21 @@ class FourDVLAPolicy:
             history_offsets=offsets[1:],
             timestep=self._timestep,
         )
+
+    @torch.no_grad()
+    def observe(self, observation: dict) -> None:
+        """Take a frame into the window without predicting: for the steps in which the robot
+        executes the rest of a predicted chunk, so the history stays the one training saw."""
+        self._take(observation)
+        self._timestep += 1
+
+    def _take(self, observation: dict) -> dict:
+        """Validate the observation and push its frame into the window (index j = offset j);
+        returns the validated observation. Raises ValueError before touching the episode."""
+        obs = validate_observation(observation, self.config.views)
+        encode_pending(self.model, [self])  # normally done already, right after the last step
+        self._frames.appendleft(self._new_frame(obs["cameras"][self.config.views[0]]))
+        return obs
 
     def finish(self, prediction: np.ndarray) -> np.ndarray:
         """The model's (chunk, 7) normalised prediction -> the action(s) to execute."""

@@ -61,6 +61,9 @@ class EvalSettings:
     width: int = 256
     hard_reset: bool = True
     max_steps: int = 0  # 0: the suite's limit
+    # Actions of each predicted chunk executed before the next prediction (ACT-style open loop;
+    # the frames in between still enter the policy's window). 1 re-plans every step.
+    execute: int = 1
     videos_per_task: int = 1
     device: str = "cpu"
     extra: dict = field(default_factory=dict)
@@ -101,6 +104,7 @@ def run_episode(env, policy, job: EvalJob, settings: EvalSettings, video_path: P
     obs = env.reset(job.init_state, seed=job.seed)
     policy.reset()
     frames, success, steps = [], False, 0
+    planned: list[np.ndarray] = []  # the rest of the chunk being executed
     limit = settings.max_steps or env.max_steps
     tick = time.perf_counter()
     while steps < limit:
@@ -109,10 +113,12 @@ def run_episode(env, policy, job: EvalJob, settings: EvalSettings, video_path: P
             "instruction": obs["instruction"],
             "cameras": {view: obs["cameras"][cam] for view, cam in camera_map.items()},
         }
-        action = policy.step(seen)
-        if action.ndim == 2:  # a chunk: execute its first action, re-plan every step
-            action = action[0]
-        obs, success, done = env.step(action)
+        if planned:
+            policy.observe(seen)
+        else:
+            actions = policy.step(seen)
+            planned = list(actions[: settings.execute] if actions.ndim == 2 else [actions])
+        obs, success, done = env.step(planned.pop(0))
         if video_path is not None:
             frames.append(obs["cameras"][next(iter(camera_map.values()))]["rgb"])
         if success or done:
@@ -340,7 +346,7 @@ def protocol(settings: EvalSettings, jobs: Sequence[EvalJob]) -> dict:
         "180-degree rotation of OpenVLA / openpi / LeRobot)",
         "renderer": os.environ.get("MUJOCO_GL", ""),
         "resolution": [settings.height, settings.width],
-        "chunk_execution": "first action of each predicted chunk, re-planned every step",
+        "chunk_execution": f"first {settings.execute} action(s) of each prediction, then re-plan",
         "checkpoint": str(settings.checkpoint),
         "checkpoint_sha256": checkpoint_hash(settings.checkpoint),
         "packages": package_versions(),
@@ -360,17 +366,27 @@ def evaluate_libero(
     width: int = 256,
     hard_reset: bool = True,
     max_steps: int = 0,
+    execute: int = 1,
     progress: bool = True,
 ) -> dict:
-    """Evaluate a checkpoint on LIBERO; writes eval_info.json and returns it."""
+    """Evaluate a checkpoint on LIBERO; writes eval_info.json and returns it. ``execute``: actions
+    of each predicted chunk run before the next prediction (``EvalSettings.execute``)."""
     from fourdvla.sim.env import suite_tasks
 
     config = _checkpoint_config(checkpoint)
     tasks = list(range(len(suite_tasks(suite)))) if tasks is None else list(tasks)
     camera_map = tuple((v, v) for v in config.views)
     jobs = [EvalJob(suite, t, i, s, camera_map) for s in seeds for t in tasks for i in init_states]
-    settings = EvalSettings(str(checkpoint), str(out), height, width, hard_reset, max_steps)
+    settings = EvalSettings(
+        str(checkpoint), str(out), height, width, hard_reset, max_steps, _execute(execute, config)
+    )
     return _run(jobs, settings, workers, progress)
+
+
+def _execute(execute: int, config) -> int:
+    if not 1 <= execute <= config.chunk:
+        raise ValueError(f"execute: {execute} must be in 1..{config.chunk} (the model's chunk)")
+    return execute
 
 
 def _checkpoint_config(checkpoint):
@@ -460,6 +476,7 @@ def evaluate_mvbench(
     width: int = 256,
     hard_reset: bool = True,
     max_steps: int = 0,
+    execute: int = 1,
     progress: bool = True,
 ) -> dict:
     """MV-Bench: libero_spatial seen from the rig. The model's primary view is fed the rig view
@@ -488,6 +505,7 @@ def evaluate_mvbench(
         width,
         hard_reset,
         max_steps,
+        _execute(execute, config),
         extra={"benchmark": "MV-Bench", "azimuths": azimuths},
     )
     info = _run(jobs, settings, workers, progress)
