@@ -33,6 +33,7 @@ class DemoSettings:
     spatial: bool = True
     train_overrides: tuple[str, ...] = ()
     max_eval_steps: int = 0
+    execute: int = 4  # actions of each predicted chunk run open loop (the recipe's chunk is 8)
 
     @classmethod
     def quick(cls, **changes) -> DemoSettings:
@@ -119,6 +120,7 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
         width=settings.size,
         hard_reset=False,
         max_steps=settings.max_eval_steps,
+        execute=settings.execute,
         progress=progress,
     )
     timings["eval_s"] = time.perf_counter() - tick

@@ -167,24 +167,30 @@ RECIPES = {
         batch_size=128,
         epochs=20.0,
     ),
-    # Two CPU cores, tens of minutes: the tiny random-init model at small resolutions.
+    # Two CPU cores, tens of minutes: the tiny random-init model at small resolutions, front and
+    # wrist views. Departures from the paper, for a model trained from scratch on 40 demos: the
+    # vision tower trains (random init, nothing to preserve) and the head predicts a chunk of 8
+    # actions (the demo executes 4 of them before predicting again, as ACT does).
     "demo-cpu": Recipe(
         name="demo-cpu",
         preset="tiny",
         model={
-            "views": ("agentview",),
+            "views": ("agentview", "robot0_eye_in_hand"),
             "current_size": (112, 112),
             "history_size": (56, 56),
             "window": 10,
             "num_frames": 3,
             "lambda_d": 0.0,
             "crop_area": 0.9,
+            "chunk": 8,
+            "freeze_vision": False,
         },
         normalization="bounds_q99",
         learning_rate=1e-3,
         weight_decay=0.01,
         batch_size=32,
         epochs=30.0,
+        max_steps=1500,
         precision="no",
         num_workers=1,
         checkpoint_every=200,
