@@ -1,0 +1,43 @@
+"""The demo's whole loop, shrunk (`fourdvla demo --quick`): record, train, evaluate, report."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("libero.libero", reason="needs the sim extra")
+
+
+def test_quick_demo_writes_a_report_and_resumes(tmp_path):
+    out = tmp_path / "demo"
+    command = [sys.executable, "-m", "fourdvla.cli", "demo", "--quick", "--out", str(out)]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "held-out success" in done.stdout
+
+    report = out / "report"
+    results = json.loads((report / "results.json").read_text())
+    assert results["demonstrations"] == 3 and results["episodes"] == 1
+    assert results["recipe"]["max_steps"] == 20
+    assert set(results["timings_s"]) == {"record_s", "train_s", "eval_s"}
+    assert (report / "loss.png").stat().st_size > 1000
+    assert (report / "rollout.mp4").stat().st_size > 1000
+    assert "| **all 1** |" in (report / "success.md").read_text()
+    info = json.loads((out / "eval" / "eval_info.json").read_text())
+    assert info["protocol"]["chunk_execution"].startswith("first 4 action(s)")
+    store = json.loads(
+        subprocess.run(
+            [sys.executable, "-m", "fourdvla.cli", "data", "info", str(out / "episodes"), "--json"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+    )
+    assert set(store["cameras"]) == {"agentview", "robot0_eye_in_hand"}
+
+    # A second run reuses the recordings, the trained model and the finished episodes.
+    again = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    rerun = json.loads((report / "results.json").read_text())
+    assert rerun["timings_s"]["train_s"] < 5 and rerun["pc_success"] == results["pc_success"]
