@@ -253,3 +253,33 @@ def test_record_replays_actions_into_the_episode_store(tmp_path):
     )
     env.close()
     assert record(job)["skipped"]  # a re-run skips what is done
+
+
+def run_expert(suite: str, task: int, init_state: int) -> tuple[bool, int]:
+    """One whole expert episode under the evaluation protocol, physics only."""
+    from fourdvla.sim.expert import expert_for_task
+
+    env = LiberoEnv(suite, task, cameras=(), hard_reset=False)
+    try:
+        env.reset(init_state, seed=0, render=False)
+        expert = expert_for_task(suite, task, env.raw)
+        expert.reset(env.raw)
+        success = False
+        while not success and env.steps < env.max_steps:
+            _, success, _ = env.step(env.from_libero_action(expert.act(env.raw)), render=False)
+        return success, env.steps
+    finally:
+        env.close()
+
+
+def test_expert_solves_an_episode():
+    success, steps = run_expert("libero_spatial", 0, 0)
+    assert success and steps < 150
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", range(10))
+def test_expert_solves_every_libero_spatial_task(task):
+    for init_state in (0, 25):
+        success, _ = run_expert("libero_spatial", task, init_state)
+        assert success, f"task {task}, init state {init_state}"

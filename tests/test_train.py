@@ -13,7 +13,13 @@ from test_data import make_episode
 from fourdvla.data.store import EpisodeStore
 from fourdvla.train import RECIPES, get_recipe, train
 
-FAST = ["batch_size=8", "num_workers=0", "checkpoint_every=3", "log_every=1"]
+FAST = [
+    "batch_size=8",
+    "num_workers=0",
+    "checkpoint_every=3",
+    "log_every=1",
+    "model.views=agentview",
+]
 
 
 @pytest.fixture(scope="module")
