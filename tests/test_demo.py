@@ -15,6 +15,7 @@ def test_quick_demo_writes_a_report_and_resumes(tmp_path):
     done = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "held-out success" in done.stdout
+    assert "EGLError" not in done.stderr  # every GL context freed before EGL shuts down
 
     report = out / "report"
     results = json.loads((report / "results.json").read_text())

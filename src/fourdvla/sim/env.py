@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import atexit
+import gc
 import os
 import weakref
 from collections.abc import Sequence
@@ -68,6 +69,7 @@ _OPEN: weakref.WeakSet = weakref.WeakSet()
 def _close_open_envs() -> None:
     for env in list(_OPEN):
         env.close()
+    gc.collect()  # render contexts of simulations a hard reset replaced, still in cycles
 
 
 @dataclass(frozen=True)
