@@ -1,8 +1,9 @@
 """Record LIBERO episodes (scripted expert or replayed actions) into an episode store.
 
 An episode is first rolled out without rendering, keeping the simulator state before each
-action; the requested cameras are then rendered by replaying those states. Physics is about 16 ms
-a step and each camera render about 100 ms, so this never renders a frame that is not kept.
+action; the requested cameras are then rendered by replaying those states. Physics is about 19 ms
+a step and, with software OpenGL, each camera render 120-150 ms (``benchmarks/sim_throughput.py``),
+so this never renders a frame that is not kept.
 
 Episodes go into a ``fourdvla.data.EpisodeStore`` (``docs/data-format.md``), named
 ``<suite>_task<kk>_init<ss>``, with the simulator states and the compiled scene (``model_xml``) as
