@@ -326,8 +326,9 @@ def _serve(args: argparse.Namespace) -> int:
         max_image_side=args.max_image_side,
     )
     dtype = getattr(torch, args.dtype) if args.dtype else None
-    model = FourDVLA.from_pretrained(args.checkpoint, dtype=dtype, device=args.device)
-    serve(model, config)
+    serve(
+        lambda: FourDVLA.from_pretrained(args.checkpoint, dtype=dtype, device=args.device), config
+    )
     return 0
 
 

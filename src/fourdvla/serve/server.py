@@ -26,6 +26,7 @@ import threading
 import time
 import traceback
 from collections import OrderedDict
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -84,11 +85,13 @@ class Batcher:
     The model runs on one worker thread, so the event loop keeps serving connections meanwhile.
     """
 
-    def __init__(self, model, max_batch: int, max_wait_ms: float):
+    def __init__(
+        self, model, max_batch: int, max_wait_ms: float, executor: ThreadPoolExecutor | None = None
+    ):
         self.model = model
         self.max_batch, self.max_wait = max_batch, max_wait_ms / 1e3
         self.queue: asyncio.Queue | None = None
-        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fourdvla-model")
+        self.executor = executor or model_thread()
         self.batch_sizes: list[int] = []
 
     async def step(self, policy, observation) -> tuple[np.ndarray, dict]:
@@ -179,9 +182,15 @@ def metadata(model) -> dict:
     }
 
 
-def create_app(model, config: ServeConfig):
-    """The FastAPI application serving ``model``. (FastAPI reads the endpoints' annotations, so
-    ``Request`` and ``WebSocket`` are imported at module level.)"""
+def model_thread() -> ThreadPoolExecutor:
+    """The one thread the model runs on."""
+    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="fourdvla-model")
+
+
+def create_app(model, config: ServeConfig, executor: ThreadPoolExecutor | None = None):
+    """The FastAPI application serving ``model``, run on ``executor`` (the thread that loaded it;
+    see ``serve``). (FastAPI reads the endpoints' annotations, so ``Request`` and ``WebSocket``
+    are imported at module level.)"""
     import json_numpy
     from fastapi import FastAPI, WebSocketDisconnect
     from fastapi.responses import JSONResponse, PlainTextResponse, Response
@@ -189,7 +198,7 @@ def create_app(model, config: ServeConfig):
     from fourdvla.policy import FourDVLAPolicy
 
     app = FastAPI(title="fourdvla policy server")
-    batcher = Batcher(model, config.max_batch, config.max_wait_ms)
+    batcher = Batcher(model, config.max_batch, config.max_wait_ms, executor)
     info = metadata(model)
     sessions: OrderedDict[str, FourDVLAPolicy] = OrderedDict()
     lock = threading.Lock()
@@ -299,12 +308,19 @@ def _from_http(payload: dict, views) -> dict:
     raise ValueError("body: needs 'cameras' (or 'image' for a one-view model) and 'instruction'")
 
 
-def serve(model, config: ServeConfig) -> None:
-    """Run the server until interrupted."""
+def serve(load_model: Callable[[], object], config: ServeConfig) -> None:
+    """Load the model with ``load_model()`` and serve it until interrupted.
+
+    The model is loaded on the thread that then runs every forward pass and history encode: on
+    CPU each thread that runs PyTorch ops gets its own OpenMP pool, and a model loaded on one
+    thread and run on another took 2-3x longer per step here (the pools contend for the cores).
+    """
     import uvicorn
 
+    executor = model_thread()
+    model = executor.submit(load_model).result()
     uvicorn.run(
-        create_app(model, config),
+        create_app(model, config, executor),
         host=config.host,
         port=config.port,
         ws_max_size=config.max_message_bytes,
