@@ -38,7 +38,22 @@ def test_quick_demo_writes_a_report_and_resumes(tmp_path):
     assert set(store["cameras"]) == {"agentview", "robot0_eye_in_hand"}
 
     # A second run reuses the recordings, the trained model and the finished episodes.
+    weights = out / "run" / "model" / "model.safetensors"
+    trained, metrics = weights.stat().st_mtime_ns, (out / "run" / "metrics.jsonl").read_text()
+    episodes = (out / "eval" / "episodes.jsonl").read_text()
     again = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     rerun = json.loads((report / "results.json").read_text())
-    assert rerun["timings_s"]["train_s"] < 5 and rerun["pc_success"] == results["pc_success"]
+    assert weights.stat().st_mtime_ns == trained
+    assert (out / "run" / "metrics.jsonl").read_text() == metrics
+    assert (out / "eval" / "episodes.jsonl").read_text() == episodes
+    assert rerun["pc_success"] == results["pc_success"]
+
+
+def test_demo_refuses_an_execute_longer_than_the_chunk(tmp_path):
+    from fourdvla.demo import DemoSettings, run_demo
+
+    settings = DemoSettings.quick(out=str(tmp_path / "demo"), execute=9)
+    with pytest.raises(ValueError, match=r"execute: 9 must be in 1\.\.8"):
+        run_demo(settings, progress=False)
+    assert not (tmp_path / "demo").exists()  # refused before anything was written

@@ -33,7 +33,7 @@ class DemoSettings:
     spatial: bool = True
     train_overrides: tuple[str, ...] = ()
     max_eval_steps: int = 0
-    execute: int = 4  # actions of each predicted chunk run open loop (the recipe's chunk is 8)
+    execute: int = 4  # actions of each predicted chunk run open loop (1..the recipe's chunk)
 
     @classmethod
     def quick(cls, **changes) -> DemoSettings:
@@ -72,13 +72,16 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     from fourdvla.train import get_recipe, train
     from fourdvla.train.trainer import latest_checkpoint
 
+    overrides = [*settings.train_overrides, f"model.spatial={str(settings.spatial).lower()}"]
+    recipe = get_recipe("demo-cpu").override(overrides)
+    chunk = recipe.model_config().chunk
+    if not 1 <= settings.execute <= chunk:  # before any recording or training
+        raise ValueError(f"execute: {settings.execute} must be in 1..{chunk} (the model's chunk)")
+
     out = Path(settings.out)
     report = out / "report"
     report.mkdir(parents=True, exist_ok=True)
     timings = {}
-
-    overrides = [*settings.train_overrides, f"model.spatial={str(settings.spatial).lower()}"]
-    recipe = get_recipe("demo-cpu").override(overrides)
 
     tick = time.perf_counter()
     store = out / "episodes"
