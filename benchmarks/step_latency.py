@@ -5,15 +5,18 @@
   history frame re-encoded by the vision tower at every step;
 - MBS, cached: the same, with each frame's history features computed once, when it arrives.
 
-All three run on one random-init model (the InternVL2.5-1B architecture by default, bf16, CPU)
-and the same synthetic calibrated RGB-D episode. Latency: the three policies take turns on each
-step in one process (rotating who goes first), so drift in the machine's speed hits them alike.
-Peak memory: each configuration again in its own process, so each peak is its own. Also times
-the components (vision tower per resolution, language model per prompt length). Prints a table
-and the ratios to single frame; writes JSON with ``--out``.
+All three run on one random-init model (the InternVL2.5-1B architecture by default, bf16, CPU;
+``--device cuda`` for a GPU) and the same synthetic calibrated RGB-D episode. Latency: the three
+policies take turns on each step in one process (rotating who goes first), so drift in the
+machine's speed hits them alike.
+Peak memory: each configuration again in its own process, so each peak is its own (resident
+memory on CPU, allocated GPU memory on CUDA). Also times the components (vision tower per
+resolution, language model per prompt length) and the ratio they imply on their own, a floor no
+caching can beat. Prints a table and the ratios to single frame; writes JSON with ``--out``.
 
     python benchmarks/step_latency.py                      # InternVL2.5-1B, bf16
     python benchmarks/step_latency.py --preset tiny --steps 4
+    python benchmarks/step_latency.py --device cuda --out benchmarks/results/step_latency_gpu.json
 """
 
 from __future__ import annotations
@@ -49,13 +52,23 @@ def build(args: argparse.Namespace):
     from fourdvla.model import FourDVLA
 
     torch.set_num_threads(args.threads)
-    return FourDVLA.from_preset(
+    model = FourDVLA.from_preset(
         args.preset,
         dtype=getattr(torch, args.dtype),
         views=tuple(args.views.split(",")),
         window=WINDOW,
         num_frames=6,
-    ).eval()
+    )
+    return model.to(args.device).eval()
+
+
+def synchronize(device: str) -> None:
+    """Wait for queued GPU work, so the clock measures it (a step returns before the new frame's
+    history encode has run on the GPU)."""
+    import torch
+
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
 
 
 def policy_for(model, name: str):
@@ -86,6 +99,7 @@ def latency(args: argparse.Namespace) -> dict:
         for name in names[t % 3 :] + names[: t % 3]:
             tick = time.perf_counter()
             policies[name].step(obs)
+            synchronize(args.device)
             if t >= args.warmup:
                 times[name].append((time.perf_counter() - tick) * 1e3)
     return {
@@ -96,19 +110,32 @@ def latency(args: argparse.Namespace) -> dict:
 
 
 def memory(args: argparse.Namespace, name: str) -> dict:
+    """Peak memory of ``name`` and that of the model alone, in MB: resident set size on CPU,
+    allocated device memory on CUDA."""
+    import torch
+
+    gpu = args.device.startswith("cuda")
     model = build(args)
     policy = policy_for(model, name)
-    after_build = rss_mb()
+    after_build = torch.cuda.memory_allocated() / 2**20 if gpu else rss_mb()
     for obs in episode(args, WINDOW // 2):
         policy.step(obs)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"peak_rss_mb": peak, "model_rss_mb": after_build}
+    synchronize(args.device)
+    if gpu:
+        peak = torch.cuda.max_memory_allocated() / 2**20
+    else:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"peak_mb": peak, "model_mb": after_build}
 
 
 def components(args: argparse.Namespace) -> dict:
     """Where a step's time goes: the vision tower at each resolution and the language model at
-    the sequence lengths of the single-frame and the 5-history-frame prompts."""
+    the sequence lengths of the single-frame and the 5-history-frame prompts, in milliseconds and
+    in floating-point operations (counted by torch's FlopCounterMode, attention included by
+    running it through the math kernel while counting)."""
     import torch
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+    from torch.utils.flop_counter import FlopCounterMode
 
     model = build(args)
     cfg, dtype = model.config, model.dtype
@@ -118,24 +145,38 @@ def components(args: argparse.Namespace) -> dict:
         fn()
         times = []
         for _ in range(repeats):
+            synchronize(args.device)
             tick = time.perf_counter()
             fn()
+            synchronize(args.device)
             times.append((time.perf_counter() - tick) * 1e3)
         return statistics.median(times)
 
+    def gflops(fn):
+        with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
+            fn()
+        return counter.get_total_flops() / 1e9
+
+    passes = {}
+    for name, size in (("vision_current", cfg.current_size), ("vision_history", cfg.history_size)):
+        pixels = torch.zeros(1, 3, *size, dtype=dtype, device=args.device)
+        passes[name] = lambda pixels=pixels: model.encode_images(pixels)
     out = {}
+    for name, history in (("llm_single", 0), ("llm_history5", 5)):
+        length = len(model.processor.prompt_ids("put the bowl on the plate", history)) + 1
+        width = model.vlm.config.text_config.hidden_size
+        embeds = torch.zeros(1, length, width, dtype=dtype, device=args.device)
+        out[f"{name}_tokens"] = length
+        passes[name] = lambda e=embeds: llm(inputs_embeds=e)
     with torch.no_grad():
-        for name, size in (
-            ("vision_current", cfg.current_size),
-            ("vision_history", cfg.history_size),
-        ):
-            pixels = torch.zeros(1, 3, *size, dtype=dtype)
-            out[f"{name}_ms"] = median_ms(lambda pixels=pixels: model.encode_images(pixels))
-        for name, history in (("llm_single", 0), ("llm_history5", 5)):
-            length = len(model.processor.prompt_ids("put the bowl on the plate", history)) + 1
-            embeds = torch.zeros(1, length, model.vlm.config.text_config.hidden_size, dtype=dtype)
-            out[f"{name}_tokens"] = length
-            out[f"{name}_ms"] = median_ms(lambda e=embeds: llm(inputs_embeds=e))
+        for name, fn in passes.items():
+            out[f"{name}_ms"] = median_ms(fn)
+            out[f"{name}_gflops"] = gflops(fn)
+    # What a cached step must still do beyond a single-frame one: encode the new frame at the
+    # history size, and run the language model over the longer prompt.
+    for unit in ("ms", "gflops"):
+        current, history, single, history5 = (out[f"{name}_{unit}"] for name in passes)
+        out[f"floor_ratio_{unit}"] = (current + history + history5) / (current + single)
     return out
 
 
@@ -145,8 +186,9 @@ def main() -> None:
     parser.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
     parser.add_argument("--views", default="agentview", help="current views, comma-separated")
     parser.add_argument("--warmup", type=int, default=6, help="steps before timing (fills k)")
-    parser.add_argument("--steps", type=int, default=10, help="timed steps")
+    parser.add_argument("--steps", type=int, default=20, help="timed steps")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
     parser.add_argument("--out", help="write the results as JSON here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -163,7 +205,7 @@ def main() -> None:
 
     def run(worker: str) -> dict:
         cmd = [sys.executable, __file__, "--worker", worker]
-        for flag in ("preset", "dtype", "views", "warmup", "steps", "threads"):
+        for flag in ("preset", "dtype", "views", "warmup", "steps", "threads", "device"):
             cmd += [f"--{flag}", str(getattr(args, flag))]
         print(f"running {worker} ...", file=sys.stderr, flush=True)
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
@@ -186,24 +228,36 @@ def main() -> None:
     parts = run("components")
 
     base = results[0]
+    where = args.device if args.device != "cpu" else f"CPU x{args.threads} threads"
+    if args.device.startswith("cuda"):
+        import torch
+
+        where += f" ({torch.cuda.get_device_name(args.device)})"
+    memory_kind = "GPU allocated" if args.device.startswith("cuda") else "peak RSS"
     print(
         f"\nFourDVLAPolicy.step, {args.preset} ({timing['parameters'] / 1e6:.0f} M params, "
-        f"random init), {args.dtype}, CPU x{args.threads} threads, views {args.views}, "
+        f"random init), {args.dtype}, {where}, views {args.views}, "
         f"window {WINDOW}; median of {args.steps} steps after {args.warmup}"
     )
-    header = f"{'config':<15} {'history':>7} {'ms/step':>9} {'x single':>9} {'peak MB':>9} "
-    print(header + f"{'x single':>9} {'+MB over model':>15}")
+    print(f"memory: {memory_kind}")
+    header = f"{'config':<15} {'history':>7} {'ms/step':>9} {'x single':>9} {'paired x':>9} "
+    print(header + f"{'peak MB':>9} {'x single':>9} {'+MB over model':>15}")
     for r in results:
         r["latency_ratio"] = r["median_ms"] / base["median_ms"]
-        r["memory_ratio"] = r["peak_rss_mb"] / base["peak_rss_mb"]
+        # Step t of every configuration ran within seconds of the others: the median of the
+        # per-step ratios is what drift in this machine's speed disturbs least.
+        pairs = zip(r["times_ms"], base["times_ms"], strict=True)
+        r["paired_ratio"] = statistics.median(mine / single for mine, single in pairs)
+        r["memory_ratio"] = r["peak_mb"] / base["peak_mb"]
         print(
             f"{r['config']:<15} {r['history_frames']:>7} {r['median_ms']:>9.1f} "
-            f"{r['latency_ratio']:>9.2f} {r['peak_rss_mb']:>9.0f} {r['memory_ratio']:>9.3f} "
-            f"{r['peak_rss_mb'] - r['model_rss_mb']:>15.0f}"
+            f"{r['latency_ratio']:>9.2f} {r['paired_ratio']:>9.2f} {r['peak_mb']:>9.0f} "
+            f"{r['memory_ratio']:>9.3f} {r['peak_mb'] - r['model_mb']:>15.0f}"
         )
     uncached, cached = results[1], results[2]
     print(
-        f"\ncached / single frame = {cached['latency_ratio']:.2f}x (goal <= 1.3x; the paper's "
+        f"\ncached / single frame = {cached['latency_ratio']:.2f}x, paired per step "
+        f"{cached['paired_ratio']:.2f}x (goal <= 1.3x; the paper's "
         f"implementation: 160.0 / 76.5 = 2.09x); no cache / single frame = "
         f"{uncached['latency_ratio']:.2f}x; no cache / cached = "
         f"{uncached['median_ms'] / cached['median_ms']:.2f}x"
@@ -214,9 +268,22 @@ def main() -> None:
         f"{parts['llm_single_ms']:.0f} ms for {parts['llm_single_tokens']} tokens (single frame), "
         f"{parts['llm_history5_ms']:.0f} ms for {parts['llm_history5_tokens']} (5 history frames)"
     )
+    ops = [parts[f"{name}_gflops"] for name in ("vision_current", "vision_history")]
+    ops += [parts[f"{name}_gflops"] for name in ("llm_single", "llm_history5")]
+    print(
+        f"floor from the components, (current + history encode + longer prompt) / (current + "
+        f"short prompt): {parts['floor_ratio_ms']:.2f}x in time; {parts['floor_ratio_gflops']:.2f}x"
+        f" in operations, ({ops[0]:.4g} + {ops[1]:.4g} + {ops[3]:.4g}) / ({ops[0]:.4g} + "
+        f"{ops[2]:.4g}) GFLOP"
+    )
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        report = {"args": vars(args), "results": results, "components": parts}
+        report = {
+            "args": vars(args),
+            "memory": memory_kind,
+            "results": results,
+            "components": parts,
+        }
         Path(args.out).write_text(json.dumps(report, indent=2))
         print(f"wrote {args.out}")
 
