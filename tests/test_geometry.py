@@ -221,7 +221,10 @@ def test_change_robot_frame_matches_the_appendix_equations():
     )
     ee = np.concatenate([rng.uniform(-1, 1, (4, 3)), rng.uniform(-1, 1, (4, 3))], axis=1)
     cams = np.stack([random_pose(rng) for _ in range(4)])
+    inputs = [a.copy() for a in (action, ee, cams)]
     out = change_robot_frame(q, t, action=action, ee_pose=ee, cam_to_base=cams)
+    for passed, kept in zip((action, ee, cams), inputs, strict=True):
+        np.testing.assert_array_equal(passed, kept)
     for i in range(4):
         np.testing.assert_allclose(out.action[i, :3], qm @ action[i, :3], atol=1e-12)
         np.testing.assert_allclose(
@@ -232,7 +235,7 @@ def test_change_robot_frame_matches_the_appendix_equations():
         np.testing.assert_allclose(psi(out.ee_pose[i, 3:6]), qm @ psi(ee[i, 3:6]), atol=1e-10)
         np.testing.assert_allclose(out.cam_to_base[i, :3, :3], qm @ cams[i, :3, :3], atol=1e-12)
         np.testing.assert_allclose(out.cam_to_base[i, :3, 3], qm @ cams[i, :3, 3] + t, atol=1e-12)
-    # The inputs are not modified, and unset quantities stay None.
+    # Unset quantities stay None.
     assert change_robot_frame(q, t, action=action).cam_to_base is None
 
 

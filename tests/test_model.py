@@ -336,6 +336,11 @@ def test_mismatched_prompt_is_a_clear_error(episode):
         ({"sampler": "random"}, "sampler"),
         ({"views": ()}, "views"),
         ({"chunk": 0}, "chunk"),
+        ({"views": "front"}, "views"),
+        ({"head_hidden": 0}, "head_hidden"),
+        ({"fourier_bands": -1}, "fourier_bands"),
+        ({"lambda_d": -1.0}, "lambda_d"),
+        ({"direction_eps": 0.0}, "direction_eps"),
     ],
 )
 def test_bad_config(overrides, message):

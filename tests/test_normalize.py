@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -83,3 +85,9 @@ def test_bad_configuration():
         ActionNormalizer("bounds_q99")
     with pytest.raises(ValueError, match="last dimension"):
         ActionNormalizer("droid_scale").normalize(np.zeros((2, 6)))
+    with pytest.raises(ValueError, match="scale"):
+        ActionNormalizer("droid_scale", scale=(15.0, 5.0))
+    stats = ActionStatistics.from_actions(np.zeros((4, 7)))
+    short = dataclasses.replace(stats, q99=stats.q99[:5])
+    with pytest.raises(ValueError, match=r"stats\.q99"):
+        ActionNormalizer("bounds_q99", short)

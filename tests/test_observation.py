@@ -55,6 +55,7 @@ BAD = [
     ((*CAM, "depth"), np.ones((24, 32), np.uint16), r"\['depth'\].*millimetres"),
     ((*CAM, "depth"), np.ones((12, 16), np.float32), r"\['depth'\]: size"),
     ((*CAM, "depth"), KeyError, r"\['depth'\]: missing"),
+    ((*CAM, "depth"), -np.ones((24, 32), np.float32), r"\['depth'\]: negative"),
     ((*CAM, "K"), np.eye(4), r"\['K'\]: must have shape"),
     ((*CAM, "K"), np.array([[np.nan, 0, 1], [0, 1, 1], [0, 0, 1]]), r"\['K'\]: must be finite"),
     ((*CAM, "K"), np.array([[0.0, 0, 16], [0, 30, 12], [0, 0, 1]]), r"\['K'\]: not a pinhole"),
@@ -81,3 +82,17 @@ def test_missing_required_camera():
         validate_observation(good_observation(), ["agentview", "wrist"])
     with pytest.raises(ValueError, match="observation: must be a dict"):
         validate_observation([1, 2])
+
+
+def test_tensors_flipped_views_and_iterators_are_accepted():
+    torch = pytest.importorskip("torch")
+    obs = good_observation()
+    camera = obs["cameras"]["agentview"]
+    rgb = np.random.default_rng(0).integers(0, 256, (24, 32, 3), dtype=np.uint8)
+    camera["rgb"] = rgb[::-1]  # LIBERO's usual vertical flip: negative strides
+    camera["depth"] = torch.from_numpy(camera["depth"]).to(torch.bfloat16)
+    out = validate_observation(obs, (name for name in ["agentview"]))["cameras"]["agentview"]
+    assert out["rgb"].flags.c_contiguous and out["depth"].flags.c_contiguous
+    np.testing.assert_array_equal(out["rgb"], rgb[::-1])
+    assert out["depth"].dtype == np.float32 and out["depth"][2, 2] == 1.0
+    assert np.isnan(out["depth"][1, 1])

@@ -110,12 +110,16 @@ def test_early_steps_and_uniform_sampler(episode):
         assert policy.last_offsets == uniform_sample(min(t + 1, 6), 3)
 
 
-def test_vision_phi(episode):
-    policy = FourDVLAPolicy(small_model(phi="vision"))
-    for obs in episode[:8]:
-        action = policy.step(obs)
-        assert np.isfinite(action).all()
-    assert len(policy.last_offsets) == 3 and policy.last_offsets[0] == 0
+def test_flipped_views_give_the_same_actions(episode):
+    # Users flip LIBERO's upside-down renders with image[::-1]: views with negative strides.
+    model = small_model(views=VIEWS)
+    plain, flipped = FourDVLAPolicy(model), FourDVLAPolicy(model)
+    for obs in episode[:4]:
+        turned = copy.deepcopy(obs)
+        for camera in turned["cameras"].values():
+            camera["rgb"] = np.ascontiguousarray(camera["rgb"][::-1])[::-1]
+            camera["depth"] = np.ascontiguousarray(camera["depth"][::-1])[::-1]
+        np.testing.assert_array_equal(flipped.step(turned), plain.step(obs))
 
 
 def test_custom_phi_is_used(episode):

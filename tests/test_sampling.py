@@ -6,15 +6,18 @@ from hypothesis import strategies as st
 from fourdvla.sampling import cosine, memory_bank_sample, thumbnail_phi, uniform_sample
 
 
-def algorithm_1(t, images, k, phi):
+def cosine_of(fa, fb):
+    return float(np.dot(fa, fb) / (np.linalg.norm(fa) * np.linalg.norm(fb) + 1e-12))
+
+
+def algorithm_1(t, images, k, phi, compare=cosine_of):
     """Algorithm 1 as printed, in timestamps, with its slips fixed as its comments say.
 
     ``images`` maps timestamp -> image for t - n + 1 .. t. Returns timestamps.
     """
 
     def similarity(a, b):
-        fa, fb = phi(images[a]), phi(images[b])
-        return float(np.dot(fa, fb) / (np.linalg.norm(fa) * np.linalg.norm(fb) + 1e-12))
+        return compare(phi(images[a]), phi(images[b]))
 
     n = len(images)
     H = [t]  # start with the current frame
@@ -86,10 +89,13 @@ def test_memory_bank_sampling_edge_cases():
 
 
 def test_custom_similarity_is_used():
-    features = np.arange(10, dtype=float)[:, None]
-    neg_distance = lambda a, b: -abs(float(a[0]) - float(b[0]))  # noqa: E731
-    kept = memory_bank_sample(features, 3, similarity=neg_distance)
-    assert kept[0] == 0 and len(kept) == 3
+    features = np.random.default_rng(3).normal(size=(12, 2))
+    neg_distance = lambda a, b: -float(np.linalg.norm(a - b))  # noqa: E731
+    kept = memory_bank_sample(features, 4, similarity=neg_distance)
+    images = {100 - j: features[j] for j in range(12)}
+    expected = algorithm_1(100, images, 4, phi=lambda x: x, compare=neg_distance)
+    assert kept == [100 - ts for ts in expected]
+    assert kept != memory_bank_sample(features, 4)  # so the similarity made the difference
 
 
 @given(n=st.integers(1, 50), k=st.integers(1, 12))

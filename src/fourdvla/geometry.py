@@ -14,8 +14,8 @@ Conventions (see ``docs/conventions.md``):
 - Euler angles use scipy's extrinsic ``"xyz"`` convention (roll about base x, then pitch about
   base y, then yaw about base z).
 
-Array functions accept numpy arrays or torch tensors with any leading batch dimensions and return
-the same kind they were given.
+Array functions accept numpy arrays or torch tensors and return the same kind they were given;
+all but :func:`project` (one camera) take any leading batch dimensions.
 """
 
 from __future__ import annotations
@@ -31,10 +31,8 @@ from scipy.spatial.transform import Rotation
 EULER = "xyz"
 
 
-def _tensor(x, dtype: torch.dtype | None = None) -> torch.Tensor:
+def _tensor(x) -> torch.Tensor:
     t = torch.as_tensor(x)
-    if dtype is not None:
-        return t.to(dtype)
     return t if t.is_floating_point() else t.to(torch.float32)
 
 
@@ -96,7 +94,7 @@ def project(points, K, cam_to_base):
 
     Args:
         points: (..., 3) points in metres in the robot base frame.
-        K: (3, 3) intrinsics; cam_to_base: (4, 4) camera-to-base transform.
+        K: (3, 3) intrinsics; cam_to_base: (4, 4) camera-to-base transform (one camera).
 
     Returns:
         (uv, depth): uv (..., 2) continuous image coordinates (u, v) in pixels, so the pixel that

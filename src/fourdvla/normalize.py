@@ -76,6 +76,12 @@ class ActionNormalizer:
             raise ValueError(f"mode: unknown normalisation {self.mode!r}; choose from {MODES}")
         if self.mode == "bounds_q99" and self.stats is None:
             raise ValueError("stats: bounds_q99 normalisation needs action statistics")
+        if len(self.scale) != GRIPPER:
+            raise ValueError(f"scale: need {GRIPPER} factors, got {len(self.scale)}")
+        if self.stats is not None:
+            for name in ("mean", "std", "min", "max", "q01", "q99"):
+                if len(getattr(self.stats, name)) != 7:
+                    raise ValueError(f"stats.{name}: need 7 values (one per action dimension)")
 
     def _bounds(self):
         low = np.asarray(self.stats.q01[:GRIPPER])

@@ -33,7 +33,10 @@ RIGID_TOLERANCE = 1e-3
 
 def _array(value, field: str) -> np.ndarray:
     if hasattr(value, "detach"):  # a torch tensor
-        value = value.detach().cpu().numpy()
+        value = value.detach().cpu()
+        if str(value.dtype) == "torch.bfloat16":  # numpy has no bfloat16
+            value = value.float()
+        value = value.numpy()
     if not isinstance(value, np.ndarray):
         try:
             value = np.asarray(value)
@@ -79,6 +82,11 @@ def validate_camera(camera, name: str) -> dict[str, np.ndarray]:
         raise ValueError(
             f"{where}['depth']: size {depth.shape} differs from rgb size {rgb.shape[:2]}"
         )
+    if (depth < 0).any():  # NaN compares False: missing, not negative
+        raise ValueError(
+            f"{where}['depth']: negative values; z-depth is >= 0 metres (mark missing pixels "
+            "with 0 or NaN)"
+        )
 
     K = _finite_matrix(camera["K"], f"{where}['K']", (3, 3))
     if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
@@ -94,7 +102,14 @@ def validate_camera(camera, name: str) -> dict[str, np.ndarray]:
             f"{where}['cam_to_base']: not a rigid transform (rotation not orthonormal with det +1,"
             f" or last row not [0, 0, 0, 1]; error {error:.2g})"
         )
-    return {"rgb": rgb, "depth": depth.astype(np.float32, copy=False), "K": K, "cam_to_base": pose}
+    # Contiguous copies where needed: a flipped view (image[::-1], LIBERO's usual fix) has
+    # negative strides, which torch cannot wrap.
+    return {
+        "rgb": np.ascontiguousarray(rgb),
+        "depth": np.ascontiguousarray(depth, dtype=np.float32),
+        "K": K,
+        "cam_to_base": pose,
+    }
 
 
 def validate_observation(observation, required_cameras: Iterable[str] = ()) -> dict:
@@ -114,13 +129,14 @@ def validate_observation(observation, required_cameras: Iterable[str] = ()) -> d
         raise ValueError("instruction: missing")
     if not isinstance(instruction, str) or not instruction.strip():
         raise ValueError("instruction: must be a non-empty string")
+    required_cameras = list(required_cameras)  # may be a one-pass iterator
     cameras = observation.get("cameras")
     if not isinstance(cameras, dict) or not cameras:
         raise ValueError("cameras: must be a non-empty dict of camera name -> camera")
     for name in required_cameras:
         if name not in cameras:
             raise ValueError(f"cameras[{name!r}]: missing (have {sorted(cameras)})")
-    names = list(required_cameras) or list(cameras)
+    names = required_cameras or list(cameras)
     out = {
         "instruction": instruction,
         "cameras": {name: validate_camera(cameras[name], name) for name in names},

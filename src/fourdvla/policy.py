@@ -31,7 +31,6 @@ from fourdvla.sampling import memory_bank_sample, thumbnail_phi, uniform_sample
 
 @dataclass
 class _Frame:
-    timestep: int
     phi: np.ndarray
     history: ViewInputs | None  # primary view at the history resolution (None if k = 1)
     pending: bool = False  # cached, but its vision features are not computed yet
@@ -56,7 +55,8 @@ class FourDVLAPolicy:
         model: the network (its processor carries the tokenizer and action statistics).
         cache_history: compute each frame's history inputs once, on arrival.
         phi: optional feature extractor for memory bank sampling, (H, W, 3) uint8 primary-view
-            image -> 1-D features; overrides ``config.phi`` (use the same phi in training).
+            image -> 1-D features, instead of the thumbnail phi that training samples with (for
+            sampling studies: the model then sees other history frames than in training).
         """
         self.model = model.eval()
         self.config = model.config
@@ -72,25 +72,13 @@ class FourDVLAPolicy:
         self._timestep = 0
         self.last_offsets = []
 
-    def _encode(self, view: ViewInputs) -> torch.Tensor:
-        pixels = view.pixels[None].to(self.model.device, self.model.dtype)
-        return self.model.encode_images(pixels)[0]
-
     def _new_frame(self, camera: dict) -> _Frame:
-        cfg = self.config
-        history, phi, pending = None, None, False
-        if cfg.num_frames > 1:
-            history = self.processor.view(camera, cfg.history_size)
-            if self.phi is None and cfg.phi == "vision":  # phi needs the features right away
-                features = self._encode(history)
-                phi = features.float().mean(dim=0).cpu().numpy()
-                if self.cache_history:
-                    history = ViewInputs(history.points, history.point_mask, features=features)
-            else:
-                pending = self.cache_history
-        if phi is None:
-            phi = (self.phi or thumbnail_phi)(camera["rgb"])
-        return _Frame(timestep=self._timestep, phi=phi, history=history, pending=pending)
+        history = None
+        if self.config.num_frames > 1:
+            history = self.processor.view(camera, self.config.history_size)
+        phi = (self.phi or thumbnail_phi)(camera["rgb"])
+        pending = history is not None and self.cache_history
+        return _Frame(phi=phi, history=history, pending=pending)
 
     def pending_frames(self) -> list[_Frame]:
         return [f for f in self._frames if f.pending]
@@ -111,12 +99,13 @@ class FourDVLAPolicy:
 
     @torch.no_grad()
     def prepare(self, observation: dict) -> Sample:
-        """Validate the observation, take its frame into the window (encoding its history view
-        once) and build the model input for this step. Raises ValueError, leaving the episode
-        untouched, when the observation breaks the contract."""
+        """Validate the observation, take its frame into the window (its history view is encoded
+        once, after this step) and build the model input for this step. Raises ValueError,
+        leaving the episode untouched, when the observation breaks the contract."""
         cfg = self.config
-        obs = self._take(observation)
+        obs = validate_observation(observation, cfg.views)
         current = [self.processor.view(obs["cameras"][v], cfg.current_size) for v in cfg.views]
+        self._push(obs)
 
         offsets = self._select()
         self.last_offsets = offsets
@@ -134,16 +123,15 @@ class FourDVLAPolicy:
     def observe(self, observation: dict) -> None:
         """Take a frame into the window without predicting: for the steps in which the robot
         executes the rest of a predicted chunk, so the history stays the one training saw."""
-        self._take(observation)
+        self._push(validate_observation(observation, self.config.views))
         self._timestep += 1
 
-    def _take(self, observation: dict) -> dict:
-        """Validate the observation and push its frame into the window (index j = offset j);
-        returns the validated observation. Raises ValueError before touching the episode."""
-        obs = validate_observation(observation, self.config.views)
+    def _push(self, obs: dict) -> None:
+        """Put a validated observation's frame into the window (index j = offset j); nothing
+        changes if preparing it fails."""
+        frame = self._new_frame(obs["cameras"][self.config.views[0]])
         encode_pending(self.model, [self])  # normally done already, right after the last step
-        self._frames.appendleft(self._new_frame(obs["cameras"][self.config.views[0]]))
-        return obs
+        self._frames.appendleft(frame)
 
     def finish(self, prediction: np.ndarray) -> np.ndarray:
         """The model's (chunk, 7) normalised prediction -> the action(s) to execute."""

@@ -9,8 +9,8 @@ The feature extractor phi is pluggable. The default, :func:`thumbnail_phi`, is a
 cross-correlation. It is the default because it needs no model: the data pipeline can compute and
 cache it once per episode on CPU workers, the streaming policy computes the very same numbers at
 run time (train and test agree by construction), and it costs well under a millisecond per frame.
-The policy can instead use the frozen vision tower's mean-pooled history features
-(``phi="vision"`` in the model config), which it computes anyway when a frame arrives.
+``FourDVLAPolicy(phi=...)`` takes another extractor for sampling studies at inference; training
+samples with the thumbnail phi stored in each episode.
 """
 
 from __future__ import annotations

@@ -11,7 +11,6 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 SAMPLERS = ("mbs", "uniform")
-PHIS = ("thumbnail", "vision")
 TEMPORAL_ENCODINGS = ("concat", "additive", "sinusoidal", "absolute", "none")
 
 # InternViT-300M-448px-V2_5, the vision tower of InternVL2.5 (1B/2B/4B) and InternVL3 (1B/2B).
@@ -110,15 +109,15 @@ class FourDVLAConfig:
         current_size / history_size: (height, width) in pixels the current views and the history
             frames are resized to; multiples of 28 (patch 14, pixel-shuffle 2).
         window: temporal window n in frames; num_frames: k, frames kept including the current one.
-        sampler: "mbs" (memory bank sampling) or "uniform"; phi: its feature extractor.
+        sampler: "mbs" (memory bank sampling over thumbnail phi features) or "uniform".
         spatial: add the 3D embedding of the patch points (the spatial vision tokens).
         spatial_hidden / fourier_bands: the embedding MLP's width and its number of Fourier
             frequency bands (0 = raw coordinates).
         min_valid_fraction: a patch with fewer valid depth pixels gets no 3D embedding.
-        crop_area: fraction of each image's area the model sees, with a square-ratio box: the
-            training augmentation crops a random box of this area, inference and evaluation the
-            centre box (OpenVLA's convention, 0.9 there), so both see objects at one scale; 1 = the
-            whole image.
+        crop_area: fraction of each image's area the model sees, in a box of the image's aspect
+            ratio: the training augmentation crops a random box of this area, inference and
+            evaluation the centre box (OpenVLA's convention, 0.9 there), so both see objects at
+            one scale; 1 = the whole image.
         temporal: "concat" (a learnable token before each frame, the paper's best), "additive"
             (learnable, added to the frame's tokens), "sinusoidal" (fixed, added), "absolute"
             (learnable, added, indexed by the frame's absolute step), or "none".
@@ -137,7 +136,6 @@ class FourDVLAConfig:
     window: int = 20
     num_frames: int = 6
     sampler: str = "mbs"
-    phi: str = "thumbnail"
     spatial: bool = True
     spatial_hidden: int = 256
     fourier_bands: int = 8
@@ -152,6 +150,8 @@ class FourDVLAConfig:
     freeze_vision: bool = True
 
     def __post_init__(self):
+        if isinstance(self.views, str):  # tuple("front") would be five one-letter cameras
+            raise ValueError(f"views: a sequence of camera names, got the string {self.views!r}")
         for name in ("views", "current_size", "history_size"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         step = self.patch_size * self.shuffle
@@ -168,13 +168,19 @@ class FourDVLAConfig:
             )
         for name, allowed in (
             ("sampler", SAMPLERS),
-            ("phi", PHIS),
             ("temporal", TEMPORAL_ENCODINGS),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: {getattr(self, name)!r} is not one of {allowed}")
-        if self.chunk < 1:
-            raise ValueError(f"chunk: must be >= 1, got {self.chunk}")
+        for name in ("chunk", "spatial_hidden", "head_hidden", "max_timestep"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if self.fourier_bands < 0:
+            raise ValueError(f"fourier_bands: must be >= 0, got {self.fourier_bands}")
+        if self.lambda_d < 0:
+            raise ValueError(f"lambda_d: must be >= 0, got {self.lambda_d}")
+        if self.direction_eps <= 0:
+            raise ValueError(f"direction_eps: must be > 0, got {self.direction_eps}")
         if not 0.0 < self.crop_area <= 1.0:
             raise ValueError(f"crop_area: must be in (0, 1], got {self.crop_area}")
         if not 0.0 <= self.min_valid_fraction <= 1.0:

@@ -152,7 +152,8 @@ def collate(samples: list[Sample], pad_token_id: int) -> FourDVLAInputs:
         points = torch.zeros((batch, m, *template.points.shape))
         point_mask = torch.zeros((batch, m, *template.point_mask.shape), dtype=torch.bool)
         image = template.features if use_features else template.pixels
-        images = torch.zeros((batch, m, *image.shape), dtype=image.dtype)
+        # On the features' device: cached history features stay on the GPU, not a round trip.
+        images = torch.zeros((batch, m, *image.shape), dtype=image.dtype, device=image.device)
     offsets = torch.zeros((batch, m), dtype=torch.long)
     valid = torch.zeros((batch, m), dtype=torch.bool)
     for b, s in enumerate(samples):
