@@ -90,6 +90,18 @@ def test_overrides():
         recipe.override(["model.spacial=true"])
     with pytest.raises(ValueError, match="not key=value"):
         recipe.override(["max_steps"])
+    for bad, field in (
+        ("checkpoint_every=0", "checkpoint_every"),
+        ("log_every=0", "log_every"),
+        ("max_steps=-3", "max_steps"),
+        ("warmup_ratio=2", "warmup_ratio"),
+        ("learning_rate=-1", "learning_rate"),
+        ("num_workers=-2", "num_workers"),
+    ):
+        with pytest.raises(ValueError, match=field):
+            recipe.override([bad])
+    with pytest.raises(ValueError, match="epochs"):
+        recipe.override(["epochs=-1", "max_steps=0"])
     with pytest.raises(ValueError, match="recipe: unknown 'demo'"):
         get_recipe("demo")
 
@@ -173,3 +185,17 @@ def test_bad_inputs_fail_before_any_work(store, tmp_path):
         )
     with pytest.raises(ValueError, match="not an episode store"):
         train(recipe, tmp_path, tmp_path / "y", progress=False)
+
+
+def test_an_epoch_ends_with_its_partial_accumulation(store, tmp_path):
+    # 48 samples in micro-batches of 2 are 24 batches; with 5 per step accelerate steps 5 times
+    # an epoch (the last on 4 batches), so one epoch is 5 steps, not 24 // 5 = 4.
+    recipe = get_recipe("demo-cpu").override(
+        [*FAST, "batch_size=10", "grad_accumulation=5", "epochs=1", "max_steps=0"]
+    )
+    train(recipe, store.root, tmp_path / "run", progress=False)
+    steps = [
+        json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert [s["step"] for s in steps] == [1, 2, 3, 4, 5]
+    assert {s["epoch"] for s in steps} == {0}

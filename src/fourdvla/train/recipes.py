@@ -67,6 +67,18 @@ class Recipe:
                 f"batch_size {self.batch_size} is not a multiple of grad_accumulation "
                 f"{self.grad_accumulation}"
             )
+        for name in ("checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be >= 1 optimizer step, got {getattr(self, name)}")
+        for name in ("max_steps", "num_workers", "weight_decay"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.epochs <= 0 and self.max_steps == 0:
+            raise ValueError(f"epochs: must be > 0 when max_steps is 0, got {self.epochs}")
+        if self.learning_rate <= 0 or self.max_grad_norm <= 0:
+            raise ValueError("learning_rate and max_grad_norm must be > 0")
+        if not 0 <= self.warmup_ratio < 1:
+            raise ValueError(f"warmup_ratio: must be in [0, 1), got {self.warmup_ratio}")
         if self.precision not in ("bf16", "no"):
             raise ValueError(f"precision: {self.precision!r} is not 'bf16' or 'no'")
         if self.normalization not in ("bounds_q99", "droid_scale"):

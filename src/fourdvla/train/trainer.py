@@ -172,7 +172,12 @@ def train(
     model.processor.normalizer = dataset.normalizer  # travels with every checkpoint
     if len(loader) == 0:
         raise ValueError(f"data: {len(dataset)} samples are fewer than one batch of {micro_batch}")
-    steps_per_epoch = len(loader) // recipe.grad_accumulation
+    # accelerate also steps on an epoch's last, partial accumulation when it prepared the loader;
+    # a stream it does not see steps on full accumulations only.
+    if streaming:
+        steps_per_epoch = len(loader) // recipe.grad_accumulation
+    else:
+        steps_per_epoch = math.ceil(len(loader) / recipe.grad_accumulation)
     total_steps = recipe.max_steps or math.ceil(recipe.epochs * steps_per_epoch)
     optimizer = torch.optim.AdamW(
         parameter_groups(model, recipe.weight_decay), lr=recipe.learning_rate
@@ -285,7 +290,9 @@ def train(
             batch_in_epoch += 1
             terms = {k: v / recipe.grad_accumulation for k, v in sums.items()}
             terms = {
-                k: float(accelerator.reduce(torch.tensor(v), "mean")) for k, v in terms.items()
+                # On the accelerator's device: NCCL cannot reduce CPU tensors.
+                k: float(accelerator.reduce(torch.tensor(v, device=accelerator.device), "mean"))
+                for k, v in terms.items()
             }
             sums = {}
             rate = samples / (time.perf_counter() - tick)
