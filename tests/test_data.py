@@ -113,7 +113,32 @@ def test_bad_files_and_episodes(tmp_path):
     bad.cameras["agentview"]["cam_to_base"] = bad.cameras["agentview"]["cam_to_base"] * 2
     with pytest.raises(EpisodeError, match="not rigid"):
         store.write("bad", bad)
+    bad = make_episode()
+    bad.cameras["agentview"]["cam_to_base"][3, :3, :3] *= 1.1  # one frame of ten
+    with pytest.raises(EpisodeError, match="not rigid"):
+        store.write("bad", bad)
+    bad = make_episode()
+    bad.cameras["wrist"]["K"][4, 0, 0] = np.nan
+    with pytest.raises(EpisodeError, match="cameras/wrist/K: must be finite"):
+        store.write("bad", bad)
+    bad = make_episode()
+    bad.cameras["wrist"]["cam_to_base"][:] = np.nan
+    with pytest.raises(EpisodeError, match="cameras/wrist/cam_to_base: must be finite"):
+        store.write("bad", bad)
+    bad = make_episode()
+    bad.proprio[2, 0] = np.inf
+    with pytest.raises(EpisodeError, match="proprio must be finite"):
+        store.write("bad", bad)
+    bad = make_episode()
+    bad.timestamps = np.zeros((10, 3))
+    with pytest.raises(EpisodeError, match=r"timestamps must have shape \(T,\)"):
+        store.write("bad", bad)
+    bad = make_episode()
+    bad.metadata["seed"] = np.int64(3)
+    with pytest.raises(EpisodeError, match="metadata must be JSON-serialisable"):
+        store.write("bad", bad)
     assert "bad" not in EpisodeStore(tmp_path)
+    assert not list((tmp_path / "episodes").glob("*.partial"))
     with pytest.raises(ValueError, match="name"):
         store.write("../escape", make_episode())
 
@@ -126,6 +151,16 @@ def test_info_and_statistics(store):
     all_actions = np.concatenate([store.open(n).actions for n in store.names()])
     np.testing.assert_allclose(info["actions"]["q99"], np.quantile(all_actions, 0.99, axis=0))
     assert (store.root / "action_stats.json").exists()
+
+    # The cache follows the episodes' contents, not just their number.
+    store.write("ep0", make_episode(steps=8, seed=7))
+    again = np.concatenate([store.open(n).actions for n in store.names()])
+    np.testing.assert_allclose(store.action_statistics().q99, np.quantile(again, 0.99, axis=0))
+    # Statistics of a subset are the subset's: a dataset's held-out episodes stay out.
+    part = np.concatenate([store.open(n).actions for n in ("ep1", "ep2")])
+    stats = store.action_statistics(["ep2", "ep1"])
+    np.testing.assert_allclose(stats.q01, np.quantile(part, 0.01, axis=0))
+    assert stats.count == len(part)
 
 
 def test_dataset_samples(store):

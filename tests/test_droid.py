@@ -221,14 +221,15 @@ def test_stream_gives_each_rank_its_own_shards_and_trains(release, tmp_path):
     ]
     # Rank 0 holds 8 + 5 samples, rank 1 holds 5: both yield 5 per epoch.
     assert len(streams[0]) == len(streams[1]) == 5
-    samples = [list(s) for s in streams]
-    assert [len(s) for s in samples] == [5, 5]
+    batches = [list(s) for s in streams]
+    assert [len(b) for b in batches] == [5, 5]
     # Rank 1 reads only its shard: its samples are the 5 steps of that one episode.
-    assert sorted(int(s.timestep) for s in samples[1]) == [0, 1, 2, 3, 4]
-    loader = torch.utils.data.DataLoader(
-        streams[0], batch_size=1, num_workers=2, collate_fn=streams[0].collate
-    )
-    assert sum(batch.actions.shape[0] for batch in loader) == 5
+    assert sorted(int(b.timestep[0]) for b in batches[1]) == [0, 1, 2, 3, 4]
+    # Batches of 2 read by 2 loader workers: len() is what comes out, whole batches only.
+    pairs = ShardStream(out, processor, rank=0, world_size=2, batch_size=2, shuffle_buffer=4)
+    loader = torch.utils.data.DataLoader(pairs, batch_size=None, num_workers=2)
+    assert len(loader) == 2
+    assert [batch.actions.shape[0] for batch in loader] == [2, 2]
     with pytest.raises(ValueError, match="ranks"):
         ShardStream(out, processor, rank=0, world_size=4)
 

@@ -47,3 +47,32 @@ def test_an_interrupted_conversion_keeps_its_manifest_and_resumes(tmp_path):
     assert verify(tmp_path) == [f"{path}: checksum mismatch"]
     with pytest.raises(ValueError, match="other settings"):
         run_sharded(plans, tmp_path, Converter(), {"v": 2}, progress=False)
+
+
+def test_new_sources_rebuild_their_shards_and_the_stream_reads_the_manifest(tmp_path):
+    from helpers import small_model
+
+    from fourdvla.data.shards import ShardStream
+
+    run_sharded(plan_shards(["b", "c"], per_shard=2), tmp_path, Converter(), {}, progress=False)
+    # A new source sorted first moves "c" into the next shard: shard 0 is rebuilt, not appended to.
+    plans = plan_shards(["a", "b", "c"], per_shard=2)
+    run_sharded(plans, tmp_path, Converter(), {}, progress=False)
+    names = {
+        s["name"]: [e["name"] for e in s["episodes"]] for s in read_manifest(tmp_path)["shards"]
+    }
+    assert names == {"shard-00000": ["a", "b"], "shard-00001": ["c"]}
+    assert sorted(p.stem for p in (tmp_path / "shard-00000" / "episodes").glob("*.h5")) == [
+        "a",
+        "b",
+    ]
+    assert verify(tmp_path) == []
+
+    # A file the manifest does not list is reported and never trained on.
+    stray = tmp_path / "shard-00001" / "episodes" / "zz.h5"
+    stray.write_bytes((tmp_path / "shard-00000" / "episodes" / "a.h5").read_bytes())
+    assert verify(tmp_path) == [f"{stray}: not in the manifest (left from an earlier conversion)"]
+    processor = small_model(views=("agentview",)).processor
+    stream = ShardStream(tmp_path, processor, batch_size=4, shuffle_buffer=1)
+    assert stream.episodes == {"shard-00000": ["a", "b"], "shard-00001": ["c"]}
+    assert len(stream) == 3 and len(list(stream)) == 3  # 12 steps in batches of 4

@@ -115,3 +115,11 @@ def test_bad_trajectories_and_options():
         Trajectory(np.full((2, 6), np.nan), np.zeros(2), np.zeros(2))
     with pytest.raises(ValueError, match="downsample_to"):
         Preprocessing(downsample_to=0)
+    with pytest.raises(ValueError, match="no steps"):
+        Trajectory(np.zeros((0, 6)), np.zeros(0), np.zeros(0))
+    with pytest.raises(ValueError, match="timestamps"):
+        Trajectory(np.zeros((2, 6)), np.zeros(2), np.array([0.0, np.nan]))
+    with pytest.raises(ValueError, match="stationary_tolerance"):
+        Preprocessing(stationary_tolerance=float("nan"))
+    with pytest.raises(ValueError, match="image_size"):
+        Preprocessing(image_size=(0, -5))

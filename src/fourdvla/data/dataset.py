@@ -39,7 +39,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         store: an EpisodeStore or its folder.
         processor: the model's processor (config, tokenizer); its normalizer is used unless
             ``normalization`` is given.
-        normalization: "bounds_q99" (fine-tuning, statistics of this store) or "droid_scale"
+        normalization: "bounds_q99" (fine-tuning, statistics of the episodes used) or "droid_scale"
             (pretraining); None keeps the processor's normalizer (or bounds_q99 if it has none).
         augment: random crops (training) or the centre crop of inference (evaluation).
         episodes: names to use (default all); seed: seeds the augmentation.
@@ -61,13 +61,6 @@ class EpisodeDataset(torch.utils.data.Dataset):
         self.processor = processor
         self.config = processor.config
         self.augment, self.seed = augment, seed
-        if normalization is not None or processor.normalizer is None:
-            mode = normalization or "bounds_q99"
-            stats = self.store.action_statistics() if mode == "bounds_q99" else None
-            self.normalizer = ActionNormalizer(mode, stats)
-        else:
-            self.normalizer = processor.normalizer
-
         self.skipped: list[tuple[str, str]] = []
         self.episodes: list[str] = []
         for name in episodes if episodes is not None else self.store.names():
@@ -76,6 +69,20 @@ class EpisodeDataset(torch.utils.data.Dataset):
                 self.skipped.append((name, reason))
             else:
                 self.episodes.append(name)
+
+        if normalization is not None or processor.normalizer is None:
+            mode = normalization or "bounds_q99"
+            if mode != "bounds_q99":
+                self.normalizer = ActionNormalizer(mode)
+            elif self.episodes:
+                # Over exactly the episodes used: a held-out split stays out of the bounds.
+                self.normalizer = ActionNormalizer(
+                    mode, self.store.action_statistics(self.episodes)
+                )
+            else:  # nothing to normalise; the trainer reports why there is no episode
+                self.normalizer = None
+        else:
+            self.normalizer = processor.normalizer
         lengths = [self.store.index[name]["steps"] for name in self.episodes]
         self._offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         self._readers: OrderedDict[str, EpisodeReader] = OrderedDict()

@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -87,6 +88,7 @@ def _convert_shard(plan: ShardPlan, out: Path, convert: Callable):
             for row in summary["rows"]:
                 yield {**row, "status": "present" if row["status"] == "written" else row["status"]}
             return
+        shutil.rmtree(root)  # its sources changed: none of its old episodes belongs to it now
     store = EpisodeStore(root, create=True)
     rows = []
     for source in plan.sources:
@@ -256,7 +258,8 @@ def is_sharded(root: str | Path) -> bool:
 
 
 def verify(root: str | Path) -> list[str]:
-    """Problems found: missing episode files and checksum mismatches (empty when all is well)."""
+    """Problems found: missing episode files, checksum mismatches and episode files the manifest
+    does not list (empty when all is well)."""
     root = Path(root)
     problems = []
     for shard in read_manifest(root)["shards"]:
@@ -269,18 +272,27 @@ def verify(root: str | Path) -> list[str]:
                 problems.append(f"{path}: missing")
             elif sha256(path) != entry["sha256"]:
                 problems.append(f"{path}: checksum mismatch")
+        listed = {entry["name"] for entry in shard["episodes"]}
+        for path in sorted((root / shard["name"] / "episodes").glob("*.h5")):
+            if path.stem not in listed:
+                problems.append(f"{path}: not in the manifest (left from an earlier conversion)")
     return problems
 
 
 class ShardStream(torch.utils.data.IterableDataset):
-    """Training samples from the complete shards of a sharded dataset, for one rank.
+    """Training batches from the complete shards of a sharded dataset, for one rank.
+
+    It yields whole collated batches (read it with ``DataLoader(stream, batch_size=None)``), so
+    that however many loader workers split the rank's share, ``len()`` is the number of batches
+    that come out.
 
     Args:
         root: the sharded dataset folder; processor: the model's processor.
         normalization: "droid_scale" (pretraining) or "bounds_q99" (statistics over all shards).
         augment: random crops as ``EpisodeDataset``; rank / world_size: this process's place in
             the job (shards rank, rank + world_size, ...); seed: shuffling and augmentation.
-        shuffle_buffer: samples mixed across episodes before they are yielded.
+        batch_size: samples per yielded batch (this rank's share of a step).
+        shuffle_buffer: samples mixed across episodes before they are batched.
     """
 
     def __init__(
@@ -292,6 +304,7 @@ class ShardStream(torch.utils.data.IterableDataset):
         rank: int = 0,
         world_size: int = 1,
         seed: int = 0,
+        batch_size: int = 1,
         shuffle_buffer: int = 256,
     ):
         from fourdvla.data.store import EpisodeStore
@@ -299,6 +312,8 @@ class ShardStream(torch.utils.data.IterableDataset):
 
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is not in 0..{world_size - 1}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size: must be >= 1, got {batch_size}")
         self.root = Path(root)
         shards = [s for s in read_manifest(self.root)["shards"] if s["complete"] and s["episodes"]]
         if len(shards) < world_size:
@@ -307,21 +322,35 @@ class ShardStream(torch.utils.data.IterableDataset):
                 "convert with fewer episodes per shard"
             )
         self.processor, self.augment, self.seed = processor, augment, seed
-        self.rank, self.world_size, self.shuffle_buffer = rank, world_size, shuffle_buffer
-        self.shards = [s["name"] for s in shards[rank::world_size]]
+        self.rank, self.world_size = rank, world_size
+        self.batch_size, self.shuffle_buffer = batch_size, shuffle_buffer
+        # The manifest, not the folders, says what a shard holds: a shard reconverted from
+        # other sources may still have files from before.
+        self.episodes = {
+            s["name"]: [e["name"] for e in s["episodes"]] for s in shards[rank::world_size]
+        }
+        self.shards = list(self.episodes)
         per_rank = [sum(s["steps"] for s in shards[r::world_size]) for r in range(world_size)]
-        self.length = min(per_rank)
+        self.length = min(per_rank) // batch_size
         stats = None
         if normalization == "bounds_q99":
             actions = []
             for shard in shards:
                 store = EpisodeStore(self.root / shard["name"])
-                for name in store.names():
-                    with store.open(name) as reader:
+                for entry in shard["episodes"]:
+                    with store.open(entry["name"]) as reader:
                         actions.append(reader.actions)
             stats = ActionStatistics.from_actions(np.concatenate(actions))
         self.normalizer = ActionNormalizer(normalization, stats)
+        # Known here from the shards' indexes, so the trainer's summary has it whatever process
+        # reads the episodes.
         self.skipped: list[tuple[str, str]] = []
+        for shard, names in self.episodes.items():
+            index = EpisodeStore(self.root / shard).index
+            for name in names:
+                missing = [v for v in processor.config.views if v not in index[name]["cameras"]]
+                if missing:
+                    self.skipped.append((name, f"no camera {missing}"))
         self._datasets = None
         self._epoch = 0
 
@@ -331,20 +360,23 @@ class ShardStream(torch.utils.data.IterableDataset):
 
         if self._datasets is None:
             self._datasets = {}
-            for shard in self.shards:
+            for shard, names in self.episodes.items():
                 ds = EpisodeDataset(
                     self.root / shard,
                     self.processor,
                     normalization="droid_scale",  # replaced below; computes no statistics
                     augment=self.augment,
-                    seed=self.seed,
+                    episodes=names,
+                    # Sample i of every shard would otherwise get the same crops.
+                    seed=self.seed * 100_000 + int(shard.rsplit("-", 1)[-1]),
                 )
                 ds.normalizer = self.normalizer
-                self.skipped += ds.skipped
                 self._datasets[shard] = ds
         return self._datasets
 
     def __len__(self) -> int:
+        """Batches per epoch: the same on every rank (the smallest rank's share), so DDP steps
+        stay in lockstep."""
         return self.length
 
     def set_epoch(self, epoch: int) -> None:
@@ -368,25 +400,26 @@ class ShardStream(torch.utils.data.IterableDataset):
     def __iter__(self):
         info = torch.utils.data.get_worker_info()
         worker, workers = (info.id, info.num_workers) if info else (0, 1)
-        quota = self.length // workers + (worker < self.length % workers)
-        if quota == 0:
+        batches = self.length // workers + (worker < self.length % workers)
+        if batches == 0:
             return
         datasets = self.datasets()
         for ds in datasets.values():
             ds.set_epoch(self._epoch)
         rng = np.random.default_rng([self.seed, self._epoch, self.rank, worker, 1])
         # Exactly ``quota`` draws: within a pass over this worker's samples none repeats.
-        buffer, drawn = [], 0
+        quota = batches * self.batch_size
+        buffer, batch, drawn = [], [], 0
         source = self._samples(worker, workers)
         for _ in range(quota):
             while len(buffer) < self.shuffle_buffer and drawn < quota:
                 buffer.append(next(source))
                 drawn += 1
             shard, index = buffer.pop(int(rng.integers(len(buffer))))
-            yield datasets[shard][index]
-
-    def collate(self, samples):
-        return self.processor.collate(samples)
+            batch.append(datasets[shard][index])
+            if len(batch) == self.batch_size:
+                yield self.processor.collate(batch)
+                batch = []
 
     def __getstate__(self):
         state = dict(self.__dict__)

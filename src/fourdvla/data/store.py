@@ -8,9 +8,10 @@ one and a re-run of a conversion skips what is already there (``EpisodeStore.con
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -73,8 +74,17 @@ class Episode:
         if self.proprio is not None:
             per_step["proprio"] = self.proprio
         for key, value in per_step.items():
+            value = np.asarray(value)
             if len(value) != steps:
                 raise EpisodeError(f"{where}: {key} has {len(value)} steps, actions {steps}")
+            if not np.issubdtype(value.dtype, np.number) or not np.isfinite(value).all():
+                raise EpisodeError(f"{where}: {key} must be finite numbers")
+        if np.asarray(self.timestamps).ndim != 1:
+            raise EpisodeError(f"{where}: timestamps must have shape (T,)")
+        try:
+            json.dumps(self.metadata)
+        except (TypeError, ValueError) as exc:
+            raise EpisodeError(f"{where}: metadata must be JSON-serialisable ({exc})") from None
         if not self.cameras:
             raise EpisodeError(f"{where}: no cameras")
         for name, cam in self.cameras.items():
@@ -94,12 +104,17 @@ class Episode:
                 raise EpisodeError(
                     f"{field_}/depth: shape {depth.shape} does not match rgb {rgb.shape[:3]}"
                 )
-            if np.asarray(cam["K"]).shape[1:] != (3, 3):
+            K = np.asarray(cam["K"], dtype=np.float64)
+            if K.shape[1:] != (3, 3):
                 raise EpisodeError(f"{field_}/K: must be (T, 3, 3)")
-            poses = np.asarray(cam["cam_to_base"])
+            if not np.isfinite(K).all() or (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
+                raise EpisodeError(f"{field_}/K: must be finite with fx, fy > 0")
+            poses = np.asarray(cam["cam_to_base"], dtype=np.float64)
             if poses.shape[1:] != (4, 4):
                 raise EpisodeError(f"{field_}/cam_to_base: must be (T, 4, 4)")
-            worst = max(rigidity_error(p) for p in poses[:: max(1, steps // 8)])
+            if not np.isfinite(poses).all():
+                raise EpisodeError(f"{field_}/cam_to_base: must be finite")
+            worst = max(rigidity_error(p) for p in poses)
             if worst > 1e-3:
                 raise EpisodeError(f"{field_}/cam_to_base: not rigid (error {worst:.2g})")
 
@@ -208,14 +223,32 @@ class EpisodeReader:
         self.close()
 
 
+def _write_atomic(path: Path, text: str) -> None:
+    """Write a small file so that readers see the old or the new one, never a part."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def write_episode(path: str | Path, episode: Episode) -> int:
     """Validate and write one episode atomically. Returns its size in bytes."""
-    import h5py
-
     path = Path(path)
     episode.validate(str(path))
     partial = path.with_name(path.name + ".partial")
-    with h5py.File(partial, "w") as f:
+    try:
+        _write_h5(partial, episode)
+        with open(partial, "rb") as f:  # on disk before the rename, so the index never lies
+            os.fsync(f.fileno())
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
+    return path.stat().st_size
+
+
+def _write_h5(path: Path, episode: Episode) -> None:
+    import h5py
+
+    with h5py.File(path, "w") as f:
         f.attrs["format"] = EPISODE_FORMAT
         f.attrs["instruction"] = episode.instruction
         f.attrs["metadata"] = json.dumps(episode.metadata)
@@ -241,8 +274,6 @@ def write_episode(path: str | Path, episode: Episode) -> int:
             g.create_dataset("phi", data=thumbnail_phi(rgb))
         for key, value in episode.extras.items():
             f.create_dataset(f"extras/{key}", data=value)
-    os.replace(partial, path)
-    return path.stat().st_size
 
 
 class EpisodeStore:
@@ -256,7 +287,7 @@ class EpisodeStore:
             if not create:
                 raise EpisodeError(f"{self.root}: not an episode store (no {STORE_FILE})")
             (self.root / "episodes").mkdir(parents=True, exist_ok=True)
-            meta.write_text(json.dumps({"format": STORE_FORMAT}, indent=2))
+            _write_atomic(meta, json.dumps({"format": STORE_FORMAT}, indent=2))
         elif json.loads(meta.read_text()).get("format") != STORE_FORMAT:
             raise EpisodeError(f"{meta}: unknown store format")
         self.index = self._read_index()
@@ -330,19 +361,27 @@ class EpisodeStore:
             with self.open(name) as reader:
                 yield reader.load()
 
-    def action_statistics(self, recompute: bool = False):
-        """q01 / q99 and the rest over every action in the store, saved as action_stats.json."""
+    def action_statistics(self, names: Sequence[str] | None = None, recompute: bool = False):
+        """q01 / q99 and the rest over every action of ``names`` (default: the whole store),
+        cached in action_stats.json for as long as those episodes stay the same files."""
         from fourdvla.normalize import ActionStatistics
 
+        names = self.names() if names is None else sorted(names)
+        unknown = [n for n in names if n not in self.index]
+        if unknown:
+            raise KeyError(f"{self.root}: no episodes {unknown[:5]}")
+        # Names, sizes and modification times: an added or rewritten episode changes the key.
+        files = [(n, self.path(n).stat().st_size, self.path(n).stat().st_mtime_ns) for n in names]
+        key = hashlib.sha256(json.dumps(files).encode()).hexdigest()
         path = self.root / STATS_FILE
         if path.exists() and not recompute:
             data = json.loads(path.read_text())
-            if data.get("episodes") == len(self):
+            if data.get("key") == key:
                 return ActionStatistics(
                     **{k: (v if k == "count" else tuple(v)) for k, v in data["stats"].items()}
                 )
         actions, skipped = [], {}
-        for name in self.names():
+        for name in names:
             try:
                 with self.open(name) as reader:
                     actions.append(reader.actions)
@@ -351,8 +390,8 @@ class EpisodeStore:
         if not actions:
             raise EpisodeError(f"{self.root}: no readable episode to compute statistics from")
         stats = ActionStatistics.from_actions(np.concatenate(actions))
-        report = {"episodes": len(self), "skipped": skipped, "stats": asdict(stats)}
-        path.write_text(json.dumps(report, indent=2))
+        report = {"key": key, "episodes": len(names), "skipped": skipped, "stats": asdict(stats)}
+        _write_atomic(path, json.dumps(report, indent=2))  # several ranks may write it at once
         return stats
 
     def info(self) -> dict:

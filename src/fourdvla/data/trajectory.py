@@ -55,8 +55,12 @@ class Trajectory:
                 f"gripper ({len(self.gripper)}) and timestamps ({len(self.timestamps)}) must "
                 f"have the {steps} steps of ee_pose"
             )
+        if steps == 0:
+            raise ValueError("ee_pose: the trajectory has no steps")
         if not (np.isfinite(self.ee_pose).all() and np.isfinite(self.gripper).all()):
             raise ValueError("ee_pose and gripper must be finite")
+        if self.timestamps.ndim != 1 or not np.isfinite(self.timestamps).all():
+            raise ValueError("timestamps: must be (T,) finite seconds")
 
     def __len__(self) -> int:
         return len(self.ee_pose)
@@ -85,8 +89,10 @@ class Preprocessing:
             raise ValueError(f"max_actions: must be at least 1, got {self.max_actions}")
         if self.downsample_to is not None and self.downsample_to < 1:
             raise ValueError(f"downsample_to: must be at least 1, got {self.downsample_to}")
-        if self.stationary_tolerance < 0:
-            raise ValueError("stationary_tolerance: must be >= 0")
+        if not self.stationary_tolerance >= 0:  # also refuses NaN
+            raise ValueError(f"stationary_tolerance: must be >= 0, got {self.stationary_tolerance}")
+        if self.image_size is not None and (len(self.image_size) != 2 or min(self.image_size) < 1):
+            raise ValueError(f"image_size: must be (height, width) > 0, got {self.image_size}")
 
 
 @dataclass

@@ -57,12 +57,16 @@ def build_model(recipe: Recipe) -> FourDVLA:
 def parameter_groups(model: FourDVLA, weight_decay: float) -> list[dict]:
     """AdamW groups: weight decay on weight matrices only, none on biases, norms, embeddings
     and the action query. The frozen vision tower is left out."""
+    # Embedding tables by module type: a name test would also catch the spatial embedding's
+    # linear layers, which are weight matrices like any other.
+    tables = {
+        id(module.weight) for module in model.modules() if isinstance(module, torch.nn.Embedding)
+    }
     decay, no_decay = [], []
-    for name, param in model.named_parameters():
+    for param in model.parameters():
         if not param.requires_grad:
             continue
-        flat = param.ndim < 2 or "norm" in name or "embed" in name or name == "action_query"
-        (no_decay if flat else decay).append(param)
+        (no_decay if param.ndim < 2 or id(param) in tables else decay).append(param)
     return [
         {"params": decay, "weight_decay": weight_decay},
         {"params": no_decay, "weight_decay": 0.0},
@@ -143,13 +147,11 @@ def train(
             rank=accelerator.process_index,
             world_size=accelerator.num_processes,
             seed=recipe.seed,
-        )
-        loader = torch.utils.data.DataLoader(
-            dataset,
             batch_size=micro_batch // accelerator.num_processes,
-            drop_last=True,
-            num_workers=recipe.num_workers,
-            collate_fn=dataset.collate,
+        )
+        # The stream yields whole batches, so its length holds with any number of workers.
+        loader = torch.utils.data.DataLoader(
+            dataset, batch_size=None, num_workers=recipe.num_workers
         )
     else:
         dataset = EpisodeDataset(
