@@ -1,10 +1,12 @@
 """The policy server against real peers: openpi-client from PyPI, this project's client, HTTP."""
 
+import asyncio
 import socket
 import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import json_numpy
@@ -16,9 +18,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fourdvla.client import PolicyClient
+from fourdvla.model import FourDVLA
 from fourdvla.policy import FourDVLAPolicy
 from fourdvla.serve import wire
-from fourdvla.serve.server import ServeConfig, create_app
+from fourdvla.serve.server import Batcher, ServeConfig, create_app
 
 
 def free_port() -> int:
@@ -82,10 +85,16 @@ def test_openpi_client_is_a_peer(server, stream):
     client = WebsocketClientPolicy(host="127.0.0.1", port=server.config.port)
     meta = client.get_server_metadata()
     assert meta["server"] == "fourdvla" and meta["views"] == ["agentview"]
-    for obs in stream[:3]:
+    first = client.infer(stream[0])["actions"]
+    for obs in stream[1:3]:
         reply = client.infer(obs)
         assert reply["actions"].shape == (7,) and np.isfinite(reply["actions"]).all()
         assert reply["server_timing"]["infer_ms"] > 0
+    # openpi-client's reset() sends nothing; a new episode on its connection is this message.
+    client.reset()
+    assert not np.allclose(client.infer(stream[0])["actions"], first, atol=1e-5)
+    assert client.infer({"reset": True}) == {"reset": True}
+    np.testing.assert_allclose(client.infer(stream[0])["actions"], first, atol=1e-5)
 
 
 def test_sessions_are_isolated(model, server, stream):
@@ -255,6 +264,140 @@ def test_http_act_with_sessions(server, stream, model):
     )
     bad = httpx.post(server.url + "/act", content=json_numpy.dumps({"instruction": "x"}))
     assert bad.status_code == 400 and "needs 'cameras'" in bad.json()["error"]
+    # A reset on its own, as on the websocket, then the episode starts again.
+    act(stream[1], session_id="r1")
+    reset = httpx.post(server.url + "/act", json={"session_id": "r1", "reset": True}, timeout=60)
+    assert reset.status_code == 200 and reset.json() == {"reset": True}
+    np.testing.assert_allclose(act(stream[0], session_id="r1")[:6], expected[0][:6], atol=1e-4)
+
+
+def test_http_malformed_arrays_are_bad_requests(server, stream):
+    cam = stream[0]["cameras"]["agentview"]
+    for array, message in [
+        ({"__numpy__": "AAAA", "dtype": ",", "shape": [1]}, "unknown dtype ','"),
+        ({"__numpy__": "AAAAAAAAAAA=", "dtype": "|O", "shape": [1]}, "refused dtype '|O'"),
+        ({"__numpy__": "AAAA", "dtype": "|u1"}, "bad array shape None"),
+        ({"__numpy__": "AAAA", "dtype": "<f4", "shape": [2]}, "array data has 3 bytes"),
+        ({"__numpy__": "not base64!", "dtype": "|u1", "shape": [1]}, "base64"),
+    ]:
+        body = json_numpy.dumps(
+            {"instruction": "x", "cameras": {"agentview": {**cam, "rgb": array}}}
+        )
+        reply = httpx.post(server.url + "/act", content=body, timeout=60)
+        assert reply.status_code == 400 and message in reply.json()["error"], reply.text
+
+
+def test_model_failures_are_answered_and_the_server_carries_on(model, stream, monkeypatch):
+    """A history encode, a ``finish`` or a whole batch that raises once (a GPU out of memory, say)
+    is an error for the requests it hit at most; the batcher serves every later request."""
+    reference = FourDVLAPolicy(model)
+    expected = [reference.step(obs) for obs in stream]
+    running = Running(model, max_batch=2, max_wait_ms=300)
+    faults = {"encode": 0, "finish": 0, "batch": 0}
+
+    def once(name, real, when=lambda *args: True):
+        def call(*args):
+            if faults[name] and when(*args):
+                faults[name] -= 1
+                raise RuntimeError(f"injected {name} failure")
+            return real(*args)
+
+        return call
+
+    def history(_, pixels):  # the history encodes only, not the forward's current views
+        return tuple(pixels.shape[-2:]) == model.config.history_size
+
+    monkeypatch.setattr(FourDVLA, "encode_images", once("encode", FourDVLA.encode_images, history))
+    monkeypatch.setattr(FourDVLAPolicy, "finish", once("finish", FourDVLAPolicy.finish))
+    batcher = running.app.state.batcher
+    monkeypatch.setattr(batcher, "_forward", once("batch", batcher._forward))
+
+    def act(obs, session):
+        body = json_numpy.dumps({**obs, "session_id": session})
+        return httpx.post(running.url + "/act", content=body, timeout=30)
+
+    try:
+        a = PolicyClient(port=running.config.port, timeout=30)
+        # The encode after the first reply fails: the frame stays pending, the next step
+        # encodes it, and the actions are the in-process ones (no history was lost).
+        faults["encode"] = 1
+        for obs, action in zip(stream[:3], expected[:3], strict=True):
+            np.testing.assert_allclose(a.infer(obs)["actions"], action, atol=1e-5)
+        assert faults["encode"] == 0
+        # finish fails for one of two requests batched together: a 500 for that one only, and
+        # both sessions carry on.
+        faults["finish"] = 1
+        with ThreadPoolExecutor(2) as pool:
+            ok, failed = sorted(pool.map(act, stream[:2], "hg"), key=lambda r: r.status_code)
+        assert (ok.status_code, failed.status_code) == (200, 500), failed.text
+        assert "injected finish failure" in failed.text
+        assert json_numpy.loads(ok.text)["server_timing"]["batch_size"] == 2
+        assert act(stream[1], "h").status_code == act(stream[1], "g").status_code == 200
+        np.testing.assert_allclose(a.infer(stream[3])["actions"], expected[3], atol=1e-5)
+        # A whole batch fails: its request gets the error, later ones are served.
+        faults["batch"] = 1
+        with pytest.raises(RuntimeError, match="injected batch failure"):
+            a.infer(stream[4])
+        with PolicyClient(port=running.config.port, timeout=30) as b:
+            np.testing.assert_allclose(b.infer(stream[0])["actions"], expected[0], atol=1e-5)
+        assert act(stream[2], "h").status_code == 200
+        assert httpx.get(running.url + "/healthz").text == "OK"
+    finally:
+        running.stop()
+
+
+def test_healthz_reports_a_stopped_batcher(model, stream):
+    running = Running(model)
+    try:
+        client = PolicyClient(port=running.config.port, timeout=30)
+        client.infer(stream[0])
+        task = running.app.state.batcher.task
+        task.get_loop().call_soon_threadsafe(task.cancel)
+        deadline = time.time() + 10
+        while not task.done():
+            assert time.time() < deadline
+            time.sleep(0.02)
+        health = httpx.get(running.url + "/healthz")
+        assert health.status_code == 503 and "batcher has stopped" in health.text
+        with pytest.raises(RuntimeError, match="batcher has stopped"):
+            client.infer(stream[1])  # an error, not a robot waiting forever
+    finally:
+        running.stop()
+
+
+def test_client_gives_up_on_a_silent_server(stream):
+    """A server that never answers: the client raises after its timeout and closes."""
+    from websockets.sync.server import serve
+
+    def silent(ws):
+        ws.send(wire.pack({"server": "silent"}))
+        for _ in ws:  # reads every request, answers none
+            pass
+
+    with serve(silent, "127.0.0.1", 0) as peer:
+        threading.Thread(target=peer.serve_forever, daemon=True).start()
+        client = PolicyClient(port=peer.socket.getsockname()[1], timeout=0.3)
+        tick = time.perf_counter()
+        with pytest.raises(TimeoutError, match=r"no reply within 0\.3 s"):
+            client.infer(stream[0])
+        assert time.perf_counter() - tick < 5
+        with pytest.raises(Exception):  # noqa: B017 - closed: a late reply is never misread
+            client.infer(stream[0])
+        peer.shutdown()
+
+
+def test_batch_sizes_are_bounded(model, stream):
+    """A long-running server keeps only the last ``keep_sizes`` batch sizes."""
+    batcher = Batcher(model, max_batch=1, max_wait_ms=0, keep_sizes=3)
+    policy = FourDVLAPolicy(model)
+
+    async def run():
+        for obs in stream[:5]:
+            await batcher.step(policy, obs)
+
+    asyncio.run(run())
+    batcher.executor.shutdown()
+    assert list(batcher.batch_sizes) == [1, 1, 1]
 
 
 def test_api_keys(model, stream):
@@ -301,6 +444,15 @@ def test_wire_round_trip(array):
     assert back["a"].dtype == array.dtype and back["n"][1] == "x"
 
 
+def test_wire_refuses_a_dtype_numpy_parses_as_code():
+    """np.dtype(",") raises SyntaxError, not TypeError: still a WireError."""
+    import msgpack
+
+    data = msgpack.packb({"__ndarray__": True, "data": b"", "dtype": ",", "shape": [0]})
+    with pytest.raises(wire.WireError, match="unknown dtype ','"):
+        wire.unpack(data)
+
+
 @settings(max_examples=400, deadline=None)
 @given(st.binary(max_size=300))
 def test_decoder_never_crashes_on_bytes(data):
@@ -324,7 +476,7 @@ fake_array = st.fixed_dictionaries(
         "data": st.binary(max_size=64),
         "dtype": st.one_of(
             st.sampled_from(
-                ["<f4", "|u1", "|O", "V8", "<c8", "S3", "<M8[s]", "[('a','<i4')]", "(2,)f4"]
+                ["<f4", "|u1", "|O", "V8", "<c8", "S3", "<M8[s]", "[('a','<i4')]", "(2,)f4", ","]
             ),
             st.text(max_size=8),
         ),

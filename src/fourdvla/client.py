@@ -25,6 +25,10 @@ class PolicyClient:
         api_key: sent as ``Authorization: Api-Key <key>``; defaults to $FOURDVLA_API_KEY.
         retries / retry_wait: connection attempts and seconds between them (a server that is
             still loading its model refuses connections for a while).
+        timeout: seconds to wait for each reply (None: forever), so that a robot never waits
+            on a stuck server. On a timeout the connection is closed (a late reply would be read
+            as the next request's) and ``TimeoutError`` raised; a new client starts a new
+            episode. Raise it for a server whose first step compiles for long.
     """
 
     def __init__(
@@ -34,11 +38,13 @@ class PolicyClient:
         api_key: str | None = None,
         retries: int = 30,
         retry_wait: float = 1.0,
+        timeout: float | None = 60.0,
     ):
         self.uri = host if host.startswith(("ws://", "wss://")) else f"ws://{host}"
         if port is not None and not host.startswith(("ws://", "wss://")):
             self.uri += f":{port}"
         self.api_key = api_key if api_key is not None else os.environ.get("FOURDVLA_API_KEY")
+        self.timeout = timeout
         self._connect(retries, retry_wait)
 
     def _connect(self, retries: int, retry_wait: float) -> None:
@@ -52,7 +58,7 @@ class PolicyClient:
                 self._ws = connect(
                     self.uri, compression=None, max_size=None, additional_headers=headers
                 )
-                self.metadata = wire.unpack(self._ws.recv())
+                self.metadata = self._receive()
                 return
             except InvalidStatus as exc:  # refused (e.g. a wrong key): retrying will not help
                 raise ConnectionRefusedError(f"{self.uri}: {exc}") from None
@@ -64,7 +70,16 @@ class PolicyClient:
     def infer(self, observation: dict) -> dict:
         """Send one observation; return the server's reply (``actions``, ``server_timing``)."""
         self._ws.send(wire.pack(observation))
-        reply = self._ws.recv()
+        return self._receive()
+
+    def _receive(self) -> dict:
+        try:
+            reply = self._ws.recv(timeout=self.timeout)
+        except TimeoutError:
+            self._ws.close()
+            raise TimeoutError(
+                f"{self.uri}: no reply within {self.timeout} s; the connection is closed"
+            ) from None
         if isinstance(reply, str):
             raise RuntimeError(f"policy server error: {reply}")
         return wire.unpack(reply)
@@ -75,11 +90,10 @@ class PolicyClient:
         return self.infer({**observation, "observe": True})
 
     def reset(self) -> None:
-        """Start a new episode (the server forgets this connection's history)."""
-        self._ws.send(wire.pack({"reset": True}))
-        reply = self._ws.recv()
-        if isinstance(reply, str):
-            raise RuntimeError(f"policy server error: {reply}")
+        """Start a new episode: the server forgets this connection's history (it answers
+        ``{"reset": True}``). openpi-client's ``reset`` sends nothing; see docs/serving.md."""
+        if self.infer({"reset": True}).get("reset") is not True:
+            raise RuntimeError(f"{self.uri}: the server did not confirm the reset")
 
     def close(self) -> None:
         self._ws.close()

@@ -9,8 +9,9 @@
   chunk) and is answered ``{"observed": True, "server_timing"}``.
 - ``POST /act`` in the OpenVLA style (json-numpy), for scripts: the observation plus an optional
   ``session_id`` (episode state per id), ``reset`` and ``observe``; the reply is
-  ``{"actions": ...}`` (or ``{"observed": true}``).
-- ``GET /healthz`` answers ``OK``.
+  ``{"actions": ...}`` (or ``{"observed": true}``; a body with ``reset`` and no observation is
+  answered ``{"reset": true}``).
+- ``GET /healthz`` answers ``OK``, or 503 once the batcher has stopped.
 
 Every websocket connection and every HTTP session id has its own ``FourDVLAPolicy``: its own
 window of frames, memory bank and cached history features. Steps that arrive together, from any
@@ -18,18 +19,20 @@ sessions, are run as one batched forward pass (``max_batch``, ``max_wait_ms``). 
 127.0.0.1 by default; any other address requires an API key, which every connection and request
 must present (``Authorization: Api-Key <key>``). Messages over ``max_message_bytes``, images
 over ``max_image_side`` pixels and observations that break the contract are answered with an
-error; they never disturb other sessions.
+error; they never disturb other sessions. A failure in the model (say, out of GPU memory) is an
+error reply to the requests it hit; the batcher carries on with the next ones.
 """
 
 from __future__ import annotations
 
 import asyncio
 import hmac
+import logging
 import queue
 import threading
 import time
 import traceback
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -41,6 +44,7 @@ from fourdvla.policy import encode_pending
 from fourdvla.serve import wire
 
 LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1"}
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -90,17 +94,34 @@ class Batcher:
     serving connections meanwhile.
     """
 
-    def __init__(self, model, max_batch: int, max_wait_ms: float, executor: Executor | None = None):
+    def __init__(
+        self,
+        model,
+        max_batch: int,
+        max_wait_ms: float,
+        executor: Executor | None = None,
+        keep_sizes: int = 1000,
+    ):
         self.model = model
         self.max_batch, self.max_wait = max_batch, max_wait_ms / 1e3
         self.queue: asyncio.Queue | None = None
+        self.task: asyncio.Task | None = None  # held here: the loop keeps only a weak reference
         self.executor = executor or model_thread()
-        self.batch_sizes: list[int] = []
+        # The sizes of the last ``keep_sizes`` batches (for tests and benchmarks), bounded as
+        # a server runs for days.
+        self.batch_sizes: deque[int] = deque(maxlen=keep_sizes)
+
+    @property
+    def alive(self) -> bool:
+        """False once the batching task has ended (it only ends when the server stops)."""
+        return self.task is None or not self.task.done()
 
     async def step(self, policy, observation) -> tuple[np.ndarray, dict]:
-        if self.queue is None:
+        if self.task is None:
             self.queue = asyncio.Queue()
-            asyncio.get_running_loop().create_task(self._run())
+            self.task = asyncio.get_running_loop().create_task(self._run())
+        if self.task.done():
+            raise RuntimeError("the policy server's batcher has stopped; see the server's log")
         future = asyncio.get_running_loop().create_future()
         await self.queue.put((policy, observation, future, time.perf_counter()))
         return await future
@@ -112,31 +133,57 @@ class Batcher:
         return {"observe_ms": 1e3 * (time.perf_counter() - tick)}
 
     async def _run(self) -> None:
-        loop = asyncio.get_running_loop()
-        while True:
-            batch = [await self.queue.get()]
-            # Everything already waiting (it queued while the model was busy) joins at once;
-            # then up to max_wait for more.
-            while len(batch) < self.max_batch and not self.queue.empty():
-                batch.append(self.queue.get_nowait())
-            deadline = loop.time() + self.max_wait
-            while len(batch) < self.max_batch and deadline > loop.time():
+        batch: list = []
+        try:
+            while True:
+                await self._gather(batch)
                 try:
-                    batch.append(await asyncio.wait_for(self.queue.get(), deadline - loop.time()))
-                except TimeoutError:
-                    break
-            results = await loop.run_in_executor(self.executor, self._forward, batch)
-            for (_, _, future, _), result in zip(batch, results, strict=True):
-                if future.done():
-                    continue
-                if isinstance(result, Exception):
-                    future.set_exception(result)
-                else:
-                    future.set_result(result)
-            # The replies go out now; the new frames' history encodes (needed from each
-            # session's next step on) run meanwhile, batched, before the next batch.
-            policies = list({id(p): p for p, *_ in batch}.values())
+                    await self._serve(batch)
+                except Exception as exc:  # fail this batch, serve the next
+                    log.exception("a batch of %d steps failed", len(batch))
+                    _fail(batch, exc)
+                batch = []
+        finally:
+            # Cancelled (the server stops) or a BaseException: nobody may wait forever.
+            while not self.queue.empty():
+                batch.append(self.queue.get_nowait())
+            _fail(batch, RuntimeError("the policy server's batcher stopped"))
+
+    async def _gather(self, batch: list) -> None:
+        """Fill ``batch`` (the caller's, so that a cancelled gather loses no step)."""
+        loop = asyncio.get_running_loop()
+        batch.append(await self.queue.get())
+        # Everything already waiting (it queued while the model was busy) joins at once;
+        # then up to max_wait for more.
+        while len(batch) < self.max_batch and not self.queue.empty():
+            batch.append(self.queue.get_nowait())
+        deadline = loop.time() + self.max_wait
+        while len(batch) < self.max_batch and deadline > loop.time():
+            try:
+                batch.append(await asyncio.wait_for(self.queue.get(), deadline - loop.time()))
+            except TimeoutError:
+                break
+
+    async def _serve(self, batch: list) -> None:
+        loop = asyncio.get_running_loop()
+        results = await loop.run_in_executor(self.executor, self._forward, batch)
+        for (_, _, future, _), result in zip(batch, results, strict=True):
+            if future.done():
+                continue
+            if isinstance(result, Exception):
+                future.set_exception(result)
+            else:
+                future.set_result(result)
+        # The replies go out now; the new frames' history encodes (needed from each
+        # session's next step on) run meanwhile, batched, before the next batch.
+        policies = list({id(p): p for p, *_ in batch}.values())
+        try:
             await loop.run_in_executor(self.executor, encode_pending, self.model, policies)
+        except Exception:  # e.g. out of GPU memory
+            # encode_pending stores features only once all are computed, so the frames stay
+            # pending: each session's next step encodes its own again (FourDVLAPolicy._push),
+            # and if that fails too, the error goes to that session's request.
+            log.exception("encoding the history frames of %d sessions failed", len(policies))
 
     def _forward(self, batch) -> list:
         """Prepare each session's step (errors stay with their session), one forward, finish."""
@@ -162,16 +209,25 @@ class Batcher:
                 if isinstance(prediction, Exception):
                     results[i] = prediction
                     continue
-                queued = batch[i][3]
                 timing = {
                     "infer_ms": 1e3 * (done - prepared),
                     "prepare_ms": 1e3 * (prepared - tick),
-                    "queue_ms": 1e3 * (tick - queued),
+                    "queue_ms": 1e3 * (tick - batch[i][3]),
                     "batch_size": len(samples),
                 }
-                results[i] = (batch[i][0].finish(prediction), timing)
+                try:
+                    results[i] = (batch[i][0].finish(prediction), timing)
+                except Exception as exc:  # noqa: BLE001 - that request's error only
+                    results[i] = exc
             self.batch_sizes.append(len(samples))
         return results
+
+
+def _fail(batch: list, exc: BaseException) -> None:
+    """Answer the steps of ``batch`` still waiting with ``exc``."""
+    for _, _, future, _ in batch:
+        if not future.done():
+            future.set_exception(exc)
 
 
 def metadata(model) -> dict:
@@ -234,7 +290,7 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
     """The FastAPI application serving ``model``, run on ``executor`` (the thread that loaded it;
     see ``serve``). (FastAPI reads the endpoints' annotations, so ``Request`` and ``WebSocket``
     are imported at module level.)"""
-    import json_numpy
+    import json_numpy  # writes the replies; the bodies are read strictly (wire.from_json)
     from fastapi import FastAPI, WebSocketDisconnect
     from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
@@ -255,6 +311,8 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
 
     @app.get("/healthz")
     async def healthz():
+        if not batcher.alive:
+            return PlainTextResponse("the batcher has stopped", status_code=503)
         return PlainTextResponse("OK")
 
     @app.websocket("/")
@@ -313,10 +371,9 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
             body = await request.body()
             if len(body) > config.max_message_bytes:
                 raise ValueError(f"body of {len(body)} bytes is over the limit")
-            payload = json_numpy.loads(body)
+            payload = wire.from_json(body)
             if not isinstance(payload, dict):
                 raise ValueError("body must be a JSON object")
-            observation = _from_http(payload, model.config.views)
             session = str(payload.get("session_id", "default"))
             with lock:
                 policy = sessions.pop(session, None) or FourDVLAPolicy(model)
@@ -325,6 +382,9 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
                     sessions.popitem(last=False)
             if payload.get("reset"):
                 policy.reset()
+                if "cameras" not in payload and "image" not in payload:
+                    return JSONResponse({"reset": True})  # a reset on its own, as on websockets
+            observation = _from_http(payload, model.config.views)
             check_sizes(observation, config.max_image_side)
             if payload.get("observe"):
                 reply = {

@@ -7,10 +7,16 @@ unchanged. Decoding here is strict, because the bytes come from the network: onl
 boolean dtypes (object, void and other kinds would read pointers or arbitrary records from the
 buffer), data length equal to shape x itemsize, bounded sizes and nesting. Anything else is a
 ``WireError`` (a ValueError), never a crash. Needs only numpy and msgpack (no torch).
+
+``from_json`` decodes the HTTP bodies of ``POST /act`` (json-numpy's arrays,
+``{"__numpy__": base64, "dtype": str, "shape": list}``) with the same checks.
 """
 
 from __future__ import annotations
 
+import base64
+import binascii
+import json
 import math
 
 import msgpack
@@ -53,33 +59,36 @@ def _dtype(value) -> np.dtype:
         raise WireError("array dtype must be a string")
     try:
         dtype = np.dtype(value)
-    except TypeError:
+    except Exception:  # noqa: BLE001 - numpy parses some strings as code: "," is a SyntaxError
         raise WireError(f"unknown dtype {value!r}") from None
     if dtype.kind not in ALLOWED_KINDS or dtype.fields is not None or dtype.subdtype is not None:
         raise WireError(f"refused dtype {value!r}: only bool, integer and float arrays")
     return dtype
 
 
+def _array(data: bytes, dtype: np.dtype, shape) -> np.ndarray:
+    if (
+        not isinstance(shape, (list, tuple))
+        or len(shape) > MAX_DIMS
+        or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)
+    ):
+        raise WireError(f"bad array shape {shape!r}")
+    if math.prod(shape) * dtype.itemsize != len(data):
+        raise WireError(
+            f"array data has {len(data)} bytes, shape {list(shape)} of {dtype} needs "
+            f"{math.prod(shape) * dtype.itemsize}"
+        )
+    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+
+
 def _decode(obj: dict):
     keys = set(obj)
     if b"__ndarray__" in keys or "__ndarray__" in keys:
         get = {k.decode() if isinstance(k, bytes) else k: v for k, v in obj.items()}
-        dtype = _dtype(get.get("dtype"))
-        shape, data = get.get("shape"), get.get("data")
+        data = get.get("data")
         if not isinstance(data, bytes):
             raise WireError("array data must be bytes")
-        if (
-            not isinstance(shape, (list, tuple))
-            or len(shape) > MAX_DIMS
-            or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)
-        ):
-            raise WireError(f"bad array shape {shape!r}")
-        if math.prod(shape) * dtype.itemsize != len(data):
-            raise WireError(
-                f"array data has {len(data)} bytes, shape {list(shape)} of {dtype} needs "
-                f"{math.prod(shape) * dtype.itemsize}"
-            )
-        return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+        return _array(data, _dtype(get.get("dtype")), get.get("shape"))
     if b"__npgeneric__" in keys or "__npgeneric__" in keys:
         get = {k.decode() if isinstance(k, bytes) else k: v for k, v in obj.items()}
         dtype, value = _dtype(get.get("dtype")), get.get("data")
@@ -121,3 +130,26 @@ def unpack(data: bytes, max_bytes: int = 64 << 20):
         MemoryError,
     ) as exc:
         raise WireError(f"malformed message: {type(exc).__name__}: {exc}") from None
+
+
+def _decode_json(obj: dict):
+    if "__numpy__" not in obj:
+        return obj
+    try:
+        data = base64.b64decode(obj["__numpy__"], validate=True)
+    except (binascii.Error, TypeError, ValueError):
+        raise WireError("array data must be a base64 string") from None
+    array = _array(data, _dtype(obj.get("dtype")), obj.get("shape"))
+    return array if array.ndim else array[()]  # json-numpy sends scalars with shape []
+
+
+def from_json(body: bytes | str):
+    """Decode a json-numpy body (as ``json_numpy.dumps`` writes it) with ``unpack``'s checks;
+    WireError on anything malformed (json_numpy's own decoder accepts any dtype, and some
+    malformed arrays make it raise SyntaxError or KeyError)."""
+    try:
+        return json.loads(body, object_hook=_decode_json)
+    except WireError:
+        raise
+    except (ValueError, TypeError, RecursionError) as exc:
+        raise WireError(f"malformed JSON body: {type(exc).__name__}: {exc}") from None
