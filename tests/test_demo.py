@@ -57,3 +57,27 @@ def test_demo_refuses_an_execute_longer_than_the_chunk(tmp_path):
     with pytest.raises(ValueError, match=r"execute: 9 must be in 1\.\.8"):
         run_demo(settings, progress=False)
     assert not (tmp_path / "demo").exists()  # refused before anything was written
+
+
+def test_a_quick_run_does_not_share_the_full_runs_folder():
+    from fourdvla.demo import DemoSettings
+
+    assert DemoSettings().out == "outputs/demo"
+    assert DemoSettings.quick().out == "outputs/demo-quick"
+    assert DemoSettings.quick(out="elsewhere").out == "elsewhere"
+
+
+def test_a_run_folder_trained_with_another_recipe_is_refused(tmp_path):
+    from fourdvla.demo import DemoSettings, run_demo
+    from fourdvla.train import get_recipe
+
+    run = tmp_path / "demo" / "run"
+    run.mkdir(parents=True)
+    full = get_recipe("demo-cpu").override(["model.spatial=true"])  # the full demo's recipe
+    (run / "recipe.json").write_text(json.dumps(full.to_dict()))
+    settings = DemoSettings.quick(out=str(tmp_path / "demo"))
+    with pytest.raises(
+        ValueError, match=r"another recipe: batch_size 32 \(now 8\), max_steps 1500 \(now 20\)"
+    ):
+        run_demo(settings, progress=False)
+    assert not (tmp_path / "demo" / "episodes").exists()  # refused before recording

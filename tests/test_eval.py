@@ -1,13 +1,15 @@
 """Closed-loop evaluation on short LIBERO episodes with a tiny (untrained) checkpoint."""
 
 import json
+import shutil
 
 import pytest
 
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
-from helpers import small_model
+from helpers import randomise_spatial_embedding, small_model
 
+from fourdvla.cli import main
 from fourdvla.eval import evaluate_libero, evaluate_mvbench
 from fourdvla.eval.libero import EvalJob, EvalSettings, run_jobs
 
@@ -36,6 +38,7 @@ def test_one_short_episode_per_worker_and_resume(checkpoint, tmp_path):
     )
     overall = info["overall"]
     assert overall["n_episodes"] == 2 and overall["pc_success"] == 0.0
+    assert overall["complete"] and overall["n_missing"] == 0 and not overall["worker_errors"]
     assert {"avg_sum_reward", "avg_max_reward", "eval_s", "eval_ep_s", "video_paths"} <= set(
         overall
     )
@@ -71,6 +74,25 @@ def test_one_short_episode_per_worker_and_resume(checkpoint, tmp_path):
     assert new[:2] == lines and len(new) == 3
     assert json.loads(new[2])["init_state"] == 2
 
+    # Resuming with settings that change results is refused, naming what differs.
+    common = dict(tasks=[0], init_states=[0], seeds=[0], progress=False)
+    with pytest.raises(ValueError, match=r"height 64 \(now 32\), width 64 \(now 32\)"):
+        evaluate_libero(checkpoint, out, height=32, width=32, hard_reset=False, **common)
+    with pytest.raises(ValueError, match=r"max_steps 3 \(now 4\), hard_reset False \(now True\)"):
+        evaluate_libero(checkpoint, out, height=64, width=64, max_steps=4, **common)
+    other = tmp_path / "other"
+    model = small_model(views=("agentview",))
+    randomise_spatial_embedding(model)
+    model.save_pretrained(other)
+    with pytest.raises(ValueError, match=r"out: .* other settings: checkpoint_sha256"):
+        evaluate_libero(other, out, height=64, width=64, hard_reset=False, max_steps=3, **common)
+    (out / "settings.json").unlink()  # episodes nobody can vouch for
+    with pytest.raises(ValueError, match=r"no settings\.json"):
+        evaluate_libero(
+            checkpoint, out, height=64, width=64, hard_reset=False, max_steps=3, **common
+        )
+    assert (out / "episodes.jsonl").read_text().splitlines() == new
+
 
 def test_a_crashed_episode_is_a_failure_and_the_run_goes_on(checkpoint, tmp_path):
     settings = EvalSettings(
@@ -80,9 +102,26 @@ def test_a_crashed_episode_is_a_failure_and_the_run_goes_on(checkpoint, tmp_path
         EvalJob("libero_spatial", 0, 0, 0, (("agentview", "no_such_camera"),)),
         EvalJob("libero_spatial", 0, 1, 0, (("agentview", "agentview"),)),
     ]
-    records = run_jobs(jobs, settings, workers=1, progress=False)
+    records, worker_errors = run_jobs(jobs, settings, workers=1, progress=False)
+    assert not worker_errors
     assert "no_such_camera" in records[0]["error"] and not records[0]["success"]
     assert "error" not in records[1] and records[1]["steps"] == 2
+
+
+def test_an_evaluation_whose_workers_fail_is_incomplete(checkpoint, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    shutil.copytree(checkpoint, broken)
+    (broken / "model.safetensors").write_bytes(b"not a weights file")
+    out = tmp_path / "eval"
+    argv = ["eval", "libero", str(broken), "--out", str(out), "--tasks", "0", "--seeds", "0"]
+    argv += ["--init-states", "0-1", "--size", "32", "--max-steps", "2", "--soft-reset"]
+    assert main(argv) == 1
+    assert "incomplete: 2 episodes did not run" in capsys.readouterr().err
+    overall = json.loads((out / "eval_info.json").read_text())["overall"]
+    assert not overall["complete"] and overall["n_missing"] == 2 and overall["n_episodes"] == 0
+    assert overall["missing"][0].startswith("libero_spatial/0/0/0/")
+    assert "could not start (2 episodes)" in overall["worker_errors"][0]
+    assert not (out / "episodes.jsonl").read_text()  # nothing stored: a re-run runs them
 
 
 def test_mvbench_layout(checkpoint, tmp_path):

@@ -136,12 +136,23 @@ def _sim_rig(args: argparse.Namespace) -> int:
     return 0
 
 
-def _sim_record(args: argparse.Namespace) -> int:
-    """Record scripted-expert (or replayed) episodes with calibrated RGB-D."""
-    from pathlib import Path
+def record_summary(results: list[dict]) -> str:
+    """One line for ``record_all``'s results; failed expert rollouts are dropped, not recorded."""
+    dropped = sum(bool(r.get("dropped")) for r in results)
+    recorded = [r for r in results if "success" in r and not r.get("dropped")]
+    skipped = sum(bool(r.get("skipped")) for r in results)
+    errors = sum("error" in r for r in results)
+    successes = sum(r["success"] for r in recorded)
+    return (
+        f"recorded {len(recorded)} episodes ({successes} successful), dropped {dropped} failed "
+        f"expert rollouts, skipped {skipped} already present, {errors} failed"
+    )
 
+
+def record_jobs(args: argparse.Namespace) -> list:
+    """The ``RecordJob`` of every episode ``sim record``'s arguments ask for."""
     from fourdvla.data.store import EpisodeStore
-    from fourdvla.sim.record import RecordJob, record_all
+    from fourdvla.sim.record import RecordJob
 
     cameras = tuple(c for c in args.cameras.split(",") if c)
     replay = EpisodeStore(args.replay) if args.replay else None
@@ -158,6 +169,7 @@ def _sim_record(args: argparse.Namespace) -> int:
                 height=args.height,
                 width=args.width,
                 seed=args.seed,
+                keep_failed=args.keep_failed,
             )
             if args.replay:
                 if job.name not in replay:
@@ -165,15 +177,18 @@ def _sim_record(args: argparse.Namespace) -> int:
                 with replay.open(job.name) as reader:
                     job = RecordJob(**{**job.__dict__, "actions": reader.actions})
             jobs.append(job)
-    results = record_all(jobs, workers=args.workers)
-    recorded = [r for r in results if "success" in r]
+    return jobs
+
+
+def _sim_record(args: argparse.Namespace) -> int:
+    """Record scripted-expert (or replayed) episodes with calibrated RGB-D."""
+    from pathlib import Path
+
+    from fourdvla.sim.record import record_all
+
+    results = record_all(record_jobs(args), workers=args.workers)
+    print(record_summary(results))
     errors = [r for r in results if "error" in r]
-    skipped = sum(bool(r.get("skipped")) for r in results)
-    successes = sum(r["success"] for r in recorded)
-    print(
-        f"recorded {len(recorded)} episodes ({successes} successful), skipped {skipped} "
-        f"already present, {len(errors)} failed"
-    )
     for r in errors:
         print(f"  {r['name']}: {r['error']}")
     Path(args.out).mkdir(parents=True, exist_ok=True)
@@ -379,6 +394,14 @@ def _eval(args: argparse.Namespace) -> int:
     )
     if args.benchmark == "mvbench":
         print(azimuth_table(info))
+    if not o["complete"]:
+        print(
+            f"incomplete: {o['n_missing']} episodes did not run; the same command runs them",
+            file=sys.stderr,
+        )
+        for error in o["worker_errors"]:
+            print(f"  {error}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -386,7 +409,9 @@ def _demo(args: argparse.Namespace) -> int:
     """Scripted demonstrations -> train the tiny 4D-VLA -> closed-loop success, on this CPU."""
     from fourdvla.demo import DemoSettings, run_demo
 
-    changes = {"out": args.out, "workers": args.workers, "spatial": not args.no_spatial}
+    changes = {"workers": args.workers, "spatial": not args.no_spatial}
+    if args.out:  # else the default folder of a full or a quick run
+        changes["out"] = args.out
     settings = DemoSettings.quick(**changes) if args.quick else DemoSettings(**changes)
     results = run_demo(settings)
     t = results["timings_s"]
@@ -395,7 +420,7 @@ def _demo(args: argparse.Namespace) -> int:
         f"{results['successes']}/{results['episodes']} = {results['pc_success']:.0f}% "
         f"(record {t['record_s']:.0f} s, train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s)"
     )
-    print(f"report: {args.out}/report")
+    print(f"report: {settings.out}/report")
     return 0
 
 
@@ -467,6 +492,9 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--workers", type=int, default=1)
     rec.add_argument("--replay", help="episode store whose episodes' actions to replay")
+    rec.add_argument(
+        "--keep-failed", action="store_true", help="also store expert rollouts that fail the task"
+    )
     rec.add_argument("--out", default="outputs/episodes", help="episode store to write into")
     rec.set_defaults(run=_sim_record)
 
@@ -574,7 +602,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = commands.add_parser("demo", help="record, train and evaluate a tiny 4D-VLA on CPU")
     demo.add_argument("--quick", action="store_true", help="a smoke run of a few minutes")
-    demo.add_argument("--out", default="outputs/demo")
+    demo.add_argument(
+        "--out", help="default outputs/demo, or outputs/demo-quick with --quick (kept apart)"
+    )
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--no-spatial", action="store_true", help="without the 3D embedding")
     demo.set_defaults(run=_demo)

@@ -8,7 +8,9 @@ success.
 4. Write a report folder: ``results.json``, ``loss.png``, ``success.md`` and one rollout video.
 
 Every stage resumes: the store skips recorded episodes, training continues from its latest
-checkpoint, the evaluation skips finished episodes.
+checkpoint, the evaluation skips finished episodes. A quick run has its own default folder
+(``outputs/demo-quick``), and a run folder trained with another recipe, or an evaluation folder
+with another checkpoint or settings, is refused rather than reused.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ class DemoSettings:
     @classmethod
     def quick(cls, **changes) -> DemoSettings:
         base = cls(
+            out="outputs/demo-quick",  # not the full run's: its stages would reuse these
             train_states=tuple(range(3)),
             test_states=(40,),
             max_eval_steps=40,
@@ -66,6 +69,21 @@ def loss_plot(metrics: Path, path: Path) -> None:
     plt.close(fig)
 
 
+def _check_recipe(run: Path, recipe) -> None:
+    """Refuse a run folder trained (or being trained) with another recipe: its model would be
+    reused, or its training resumed under the new recipe."""
+    path = run / "recipe.json"
+    if not path.exists():
+        return
+    stored = json.loads(path.read_text())
+    wanted = json.loads(json.dumps(recipe.to_dict()))  # tuples as JSON lists, like the file
+    differ = [f"{k} {stored.get(k)!r} (now {v!r})" for k, v in wanted.items() if stored.get(k) != v]
+    if differ:
+        raise ValueError(
+            f"out: {run} was trained with another recipe: {', '.join(differ)}; use another --out"
+        )
+
+
 def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     from fourdvla.eval import evaluate_libero
     from fourdvla.sim.record import RecordJob, record_all
@@ -77,8 +95,10 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     chunk = recipe.model_config().chunk
     if not 1 <= settings.execute <= chunk:  # before any recording or training
         raise ValueError(f"execute: {settings.execute} must be in 1..{chunk} (the model's chunk)")
-
     out = Path(settings.out)
+    run = out / ("run" if settings.spatial else "run_no_spatial")
+    _check_recipe(run, recipe)  # before recording: a refused run should cost nothing
+
     report = out / "report"
     report.mkdir(parents=True, exist_ok=True)
     timings = {}
@@ -104,7 +124,6 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     timings["record_s"] = time.perf_counter() - tick
 
     tick = time.perf_counter()
-    run = out / ("run" if settings.spatial else "run_no_spatial")
     if not (run / "model" / "model.safetensors").exists():
         train(recipe, store, run, resume=latest_checkpoint(run) is not None, progress=progress)
     timings["train_s"] = time.perf_counter() - tick
@@ -127,6 +146,12 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
         progress=progress,
     )
     timings["eval_s"] = time.perf_counter() - tick
+    if not info["overall"]["complete"]:
+        raise RuntimeError(
+            f"evaluation incomplete: {info['overall']['n_missing']} episodes did not run "
+            f"({'; '.join(info['overall']['worker_errors']) or 'no error reported'}); "
+            "run the demo again to finish them"
+        )
 
     suffix = "" if settings.spatial else "_no_spatial"
     loss_plot(run / "metrics.jsonl", report / f"loss{suffix}.png")

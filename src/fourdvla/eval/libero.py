@@ -4,7 +4,10 @@ The protocol: for each task, init state and seed, a reset (hard, by default, as 
 protocol does), 10 wait steps, then the policy until success or the suite's step limit. Episodes
 run in parallel worker processes, each with its own renderer; each finished episode is appended
 to ``episodes.jsonl`` at once, so an interrupted evaluation resumes and skips what is done; an
-episode that crashes is recorded as a failure with its error and the run goes on.
+episode that crashes is recorded as a failure with its error and the run goes on. ``settings.json``
+holds what the stored episodes depend on (the checkpoint's hash, resolution, step limit, chunk
+execution, reset mode); resuming with other settings is refused. Episodes that never ran (a worker
+died) are listed in ``eval_info.json`` as missing, with ``overall.complete`` false.
 
 ``eval_info.json`` uses the field names of LeRobot's ``lerobot-eval`` (``per_task``,
 ``per_group``, ``overall`` with ``pc_success``, ``n_episodes``, ``eval_s``, ``video_paths``), adds
@@ -15,6 +18,8 @@ orientation, renderer, resolution, package versions and the checkpoint's hash.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import hashlib
 import json
 import os
@@ -30,6 +35,7 @@ import numpy as np
 
 EPISODES_FILE = "episodes.jsonl"
 INFO_FILE = "eval_info.json"
+SETTINGS_FILE = "settings.json"
 
 
 @dataclass(frozen=True)
@@ -71,11 +77,59 @@ class EvalSettings:
 
 def checkpoint_hash(checkpoint: str | Path) -> str:
     """sha256 of the checkpoint's weights file."""
+    weights = Path(checkpoint) / "model.safetensors"
+    stat = weights.stat()
+    return _file_hash(str(weights.resolve()), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.cache  # keyed by size and mtime too: an evaluation asks twice, and 4B weights are 8 GB
+def _file_hash(path: str, size: int, mtime_ns: int) -> str:
     digest = hashlib.sha256()
-    with open(Path(checkpoint) / "model.safetensors", "rb") as f:
+    with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def settings_fingerprint(settings: EvalSettings) -> dict:
+    """What an episode's result depends on besides its job key."""
+    return {
+        "checkpoint_sha256": checkpoint_hash(settings.checkpoint),
+        "height": settings.height,
+        "width": settings.width,
+        "max_steps": settings.max_steps,
+        "execute": settings.execute,
+        "hard_reset": settings.hard_reset,
+    }
+
+
+def _check_settings(out: Path, fingerprint: dict, has_episodes: bool) -> None:
+    """Refuse to resume episodes produced under other settings; then record the settings."""
+    path = out / SETTINGS_FILE
+    if has_episodes:
+        if not path.exists():
+            raise ValueError(
+                f"out: {out} has {EPISODES_FILE} but no {SETTINGS_FILE} to tell which checkpoint "
+                "and settings produced them; use another --out"
+            )
+        stored = json.loads(path.read_text())
+
+        def show(value):  # a hash's first 12 digits are enough to tell two apart
+            return value[:12] if isinstance(value, str) and len(value) == 64 else value
+
+        differ = [
+            f"{k} {show(stored.get(k))!r} (now {show(v)!r})"
+            for k, v in fingerprint.items()
+            if stored.get(k) != v
+        ]
+        if differ:
+            raise ValueError(
+                f"out: {out} holds episodes run with other settings: {', '.join(differ)}; "
+                "use another --out"
+            )
+    partial = path.with_suffix(".partial")
+    partial.write_text(json.dumps(fingerprint, indent=2))
+    os.replace(partial, path)  # atomic: a crash never leaves a half-written fingerprint
 
 
 def package_versions() -> dict[str, str]:
@@ -156,8 +210,12 @@ def _worker(jobs: Sequence[EvalJob], settings: EvalSettings, videos: set, result
     from fourdvla.sim.rig import LIBERO_TABLETOP_RIG
 
     torch.set_num_threads(1)
-    model = FourDVLA.from_pretrained(settings.checkpoint, device=settings.device)
-    policy = FourDVLAPolicy(model)
+    try:
+        model = FourDVLA.from_pretrained(settings.checkpoint, device=settings.device)
+        policy = FourDVLAPolicy(model)
+    except Exception as exc:  # noqa: BLE001 - reported: none of this worker's episodes can run
+        results.put({"worker_error": f"{type(exc).__name__}: {exc}", "jobs": len(jobs)})
+        return
     env, env_key = None, None
     for job in jobs:
         try:
@@ -199,13 +257,18 @@ def _worker(jobs: Sequence[EvalJob], settings: EvalSettings, videos: set, result
                     "traceback": traceback.format_exc(limit=5),
                 }
             )
-            env, env_key = None, None  # the env may be broken: build a new one
+            if env is not None:  # it may be broken: free its renderer, build a new one
+                with contextlib.suppress(Exception):  # a broken env may fail to close too
+                    env.close()
+            env, env_key = None, None
 
 
 def run_jobs(
     jobs: Sequence[EvalJob], settings: EvalSettings, workers: int = 1, progress: bool = True
-) -> list[dict]:
-    """Run what ``episodes.jsonl`` does not have yet; return every episode's record."""
+) -> tuple[list[dict], list[str]]:
+    """Run what ``episodes.jsonl`` does not have yet. Returns the records of the episodes done
+    (in job order) and the errors of workers that died or could not start; the jobs without a
+    record are run again on resume."""
     import multiprocessing as mp
 
     from tqdm import tqdm
@@ -221,11 +284,13 @@ def run_jobs(
             except json.JSONDecodeError:  # a line cut by a crash: run that episode again
                 continue
             done[record["key"]] = record
+    _check_settings(out, settings_fingerprint(settings), has_episodes=bool(done))
     todo = [job for job in jobs if job.key not in done]
     first = {}  # the first (init state, seed) of each task and camera set gets a video
     for job in jobs:
         first.setdefault((job.suite, job.task, job.camera_map), []).append(job.key)
     videos = {k for keys in first.values() for k in keys[: settings.videos_per_task]}
+    worker_errors = []
     if todo:
         context = mp.get_context("spawn")
         results = context.Queue()
@@ -249,6 +314,12 @@ def run_jobs(
                     if any(p.is_alive() for p in procs):
                         continue
                     break  # workers gone: what is missing is run again on resume
+                if "worker_error" in record:
+                    worker_errors.append(
+                        f"a worker could not start ({record['jobs']} episodes): "
+                        f"{record['worker_error']}"
+                    )
+                    continue
                 f.write(json.dumps(record) + "\n")
                 f.flush()
                 os.fsync(f.fileno())
@@ -259,15 +330,25 @@ def run_jobs(
                 bar.update()
         for p in procs:
             p.join()
-    return [done[job.key] for job in jobs if job.key in done]
+        worker_errors += [
+            f"a worker process died (exit code {p.exitcode})" for p in procs if p.exitcode
+        ]
+    return [done[job.key] for job in jobs if job.key in done], worker_errors
 
 
 def _rate(records: list[dict]) -> float:
     return 100.0 * sum(r["success"] for r in records) / max(len(records), 1)
 
 
-def summarise(records: list[dict], protocol: dict, eval_s: float) -> dict:
-    """eval_info.json: LeRobot's fields plus per-seed success (mean, std) and the protocol."""
+def summarise(
+    records: list[dict],
+    protocol: dict,
+    eval_s: float,
+    missing: Sequence[str] = (),
+    worker_errors: Sequence[str] = (),
+) -> dict:
+    """eval_info.json: LeRobot's fields plus per-seed success (mean, std) and the protocol.
+    ``missing``: keys of the episodes that did not run; the rates cover only ``records``."""
     groups: dict[str, list[dict]] = {}
     tasks: dict[tuple, list[dict]] = {}
     for r in records:
@@ -319,6 +400,10 @@ def summarise(records: list[dict], protocol: dict, eval_s: float) -> dict:
         "eval_ep_s": eval_s / max(len(records), 1),
         "video_paths": [r["video_path"] for r in records if "video_path" in r],
         "errors": [{"key": r["key"], "error": r["error"]} for r in records if "error" in r],
+        "complete": not missing,
+        "n_missing": len(missing),
+        "missing": list(missing),
+        "worker_errors": list(worker_errors),
         **seed_stats(records),
     }
     return {
@@ -401,8 +486,12 @@ def _checkpoint_config(checkpoint):
 
 def _run(jobs, settings: EvalSettings, workers: int, progress: bool) -> dict:
     tick = time.perf_counter()
-    records = run_jobs(jobs, settings, workers, progress)
-    info = summarise(records, protocol(settings, jobs), time.perf_counter() - tick)
+    records, worker_errors = run_jobs(jobs, settings, workers, progress)
+    finished = {r["key"] for r in records}
+    missing = [job.key for job in jobs if job.key not in finished]
+    info = summarise(
+        records, protocol(settings, jobs), time.perf_counter() - tick, missing, worker_errors
+    )
     (Path(settings.out) / INFO_FILE).write_text(json.dumps(info, indent=2))
     return info
 

@@ -117,7 +117,8 @@ def record(job: RecordJob, env=None, store=None) -> dict:
     kind; one is made when not given. Returns a summary dict."""
     from fourdvla.data.store import Episode, EpisodeStore
 
-    store = store or EpisodeStore(job.out, create=True)
+    if store is None:  # not ``store or``: an empty store is falsy (it has a length)
+        store = EpisodeStore(job.out, create=True)
     if job.name in store:
         return {"name": job.name, "skipped": True}
     env = env or make_env(job)
@@ -159,13 +160,15 @@ def record(job: RecordJob, env=None, store=None) -> dict:
 
 def _worker(jobs: Sequence[RecordJob], queue) -> None:
     """Record jobs in this process, reusing one env per task and cameras (made here: EGL
-    contexts do not survive a fork)."""
+    contexts do not survive a fork) and one store per ``out`` folder."""
     from fourdvla.data.store import EpisodeStore
 
-    env, key, store = None, None, None
+    env, key, stores = None, None, {}
     for job in jobs:
         try:
-            store = store or EpisodeStore(job.out, create=True)
+            if job.out not in stores:
+                stores[job.out] = EpisodeStore(job.out, create=True)
+            store = stores[job.out]
             if job.name in store:
                 queue.put({"name": job.name, "skipped": True})
                 continue
