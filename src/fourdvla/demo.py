@@ -84,6 +84,20 @@ def _check_recipe(run: Path, recipe) -> None:
         )
 
 
+def _check_recordings(store: Path, size: int) -> None:
+    """Refuse recordings of another image size: the record stage would keep them by name."""
+    from fourdvla.data.store import EpisodeStore
+
+    if not (store / "store.json").exists():
+        return
+    sizes = {tuple(s) for e in EpisodeStore(store).index.values() for s in e["cameras"].values()}
+    if sizes - {(size, size)}:
+        raise ValueError(
+            f"out: {store} holds recordings at {sorted(sizes)} (height, width), not "
+            f"{size} x {size}; use another --out"
+        )
+
+
 def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     from fourdvla.eval import evaluate_libero
     from fourdvla.sim.record import RecordJob, record_all
@@ -98,6 +112,7 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     out = Path(settings.out)
     run = out / ("run" if settings.spatial else "run_no_spatial")
     _check_recipe(run, recipe)  # before recording: a refused run should cost nothing
+    _check_recordings(out / "episodes", settings.size)
 
     report = out / "report"
     report.mkdir(parents=True, exist_ok=True)
