@@ -80,6 +80,23 @@ def test_stereo_rejects_unequal_frames_and_marks_no_match_missing():
         stereo_depth(flat, flat[:, :60], 100.0, 0.1)
 
 
+def test_near_surfaces_beyond_the_search_cap_are_matched_at_a_smaller_scale():
+    # A textured plane 0.2 m from a 6.3 cm pair with fx 1000 px is 315 px of disparity, past
+    # the 256 px cap: the pair is matched at half size instead of being matched wrongly.
+    rng = np.random.default_rng(0)
+    texture = rng.integers(0, 256, (12, 160, 3), dtype=np.uint8)
+    left = np.repeat(np.repeat(texture, 8, axis=0), 8, axis=1)  # (96, 1280)
+    right = np.roll(left, -315, axis=1)  # left pixel u is right pixel u - 315
+    matcher = StereoMatcher(min_depth=0.15, max_depth=1.5)
+    assert matcher.scale(1000.0, 0.063) == 2
+    depth = stereo_depth(left, right, 1000.0, 0.063, matcher)
+    assert depth.shape == (96, 1280)
+    seen = depth[:, 400:]  # columns whose match lies inside the right image
+    valid = seen > 0
+    assert valid.mean() > 0.8
+    np.testing.assert_allclose(np.median(seen[valid]), 0.2, rtol=0.02)
+
+
 def test_conversion_calibration_depth_and_preprocessing(release, tmp_path):
     root, folders = release
     out = tmp_path / "shards"
@@ -150,7 +167,8 @@ def test_resume_after_interruption(release, tmp_path):
 def test_bad_episodes_are_skipped_with_reasons(release, tmp_path):
     root, folders = release
     raw = tmp_path / "raw"
-    names = ["truncated", "no_video", "unknown_serial", "not_rigid", "unequal", "good"]
+    names = ["truncated", "no_video", "unknown_serial", "not_rigid", "unequal", "failed"]
+    names += ["short_offset", "good"]
     for name in names:
         shutil.copytree(folders[1], raw / name)
     calibration = tmp_path / "calibration"
@@ -166,6 +184,8 @@ def test_bad_episodes_are_skipped_with_reasons(release, tmp_path):
         meta["uuid"] = f"{uuid}_{name}"
         if name == "unknown_serial":
             meta["ext2_cam_serial"] = "99999999"
+        if name == "failed":
+            meta["success"] = False
         meta_path.write_text(json.dumps(meta))
         for table in tables.values():
             table[meta["uuid"]] = dict(table[uuid])
@@ -177,6 +197,11 @@ def test_bad_episodes_are_skipped_with_reasons(release, tmp_path):
     data = (raw / "truncated" / "trajectory.h5").read_bytes()
     (raw / "truncated" / "trajectory.h5").write_bytes(data[: len(data) // 3])
     (raw / "no_video" / "recordings" / "MP4" / f"{SERIALS[1]}-stereo.mp4").unlink()
+    with h5py.File(raw / "short_offset" / "trajectory.h5", "r+") as f:
+        key = f"observation/camera_extrinsics/{SERIALS[2]}_left_gripper_offset"
+        offset = f[key][:]
+        del f[key]
+        f[key] = offset[:-1]
     mp4 = raw / "unequal" / "recordings" / "MP4"
     (mp4 / f"{SERIALS[2]}-stereo.mp4").unlink()
     with h5py.File(raw / "unequal" / "trajectory.h5", "r") as f:
@@ -198,8 +223,10 @@ def test_bad_episodes_are_skipped_with_reasons(release, tmp_path):
     assert "99999999" in status["unknown_serial"]["reason"]
     assert "not rigid" in status["not_rigid"]["reason"]
     assert "unequal size" in status["unequal"]["reason"]
-    assert report["skipped"] == 5 and sum(report["reasons"].values()) == 5
-    assert json.loads((tmp_path / "out" / "conversion_report.json").read_text())["skipped"] == 5
+    assert "a failed demonstration" in status["failed"]["reason"]
+    assert f"gripper offset of {SERIALS[2]} has" in status["short_offset"]["reason"]
+    assert report["skipped"] == 7 and sum(report["reasons"].values()) == 7
+    assert json.loads((tmp_path / "out" / "conversion_report.json").read_text())["skipped"] == 7
 
 
 def test_stream_gives_each_rank_its_own_shards_and_trains(release, tmp_path):

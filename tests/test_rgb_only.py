@@ -11,7 +11,13 @@ import sys
 import numpy as np
 import pytest
 
-from fourdvla.data.rgb_only import REPORT_FILE, convert_lerobot_v3, convert_rlds
+from fourdvla.data.rgb_only import (
+    REPORT_FILE,
+    SkipEpisode,
+    convert_lerobot_v3,
+    convert_rlds,
+    decode_span,
+)
 from fourdvla.data.store import EpisodeStore
 from fourdvla.data.trajectory import Preprocessing, Trajectory, select
 
@@ -304,7 +310,14 @@ def test_rlds_converts_tfrecord_shards(tmp_path):
             ),
             rlds_record(*truth["b"], {"language_instruction": "fold the towel"}),
         ],
-        [rlds_record(*truth["c"], {"language_instruction": "too long"})],
+        [
+            rlds_record(*truth["c"], {"language_instruction": "too long"}),
+            rlds_record(
+                *truth["a"],
+                {"language_instruction": "put the marker in the cup"},
+                DROID_PATH.replace("/success/", "/failure/"),
+            ),
+        ],
     ]
     for shard, contents in zip(shards, records, strict=True):
         writer = tfrecord.TFRecordWriter(str(shard))
@@ -323,10 +336,15 @@ def test_rlds_converts_tfrecord_shards(tmp_path):
         name_a: ("written", None),
         name_b: ("written", None),
         "rlds_droid_101-train-00001-of-00002_000000": ("skipped", "more than 20 actions"),
+        name_a.replace("_success_", "_failure_"): ("skipped", "a failed demonstration"),
         "rlds_droid_101-val-00000-of-00001_unreadable": ("skipped", "tfrecord unreadable"),
     }
-    assert report["written"] == 2 and report["skipped"] == 2 and report["dropped_too_long"] == 1
-    assert report["reasons"] == {"more than 20 actions": 1, "tfrecord unreadable": 1}
+    assert report["written"] == 2 and report["skipped"] == 3 and report["dropped_too_long"] == 1
+    assert report["reasons"] == {
+        "more than 20 actions": 1,
+        "a failed demonstration": 1,
+        "tfrecord unreadable": 1,
+    }
     assert report["stationary_removed"] == 3 and report["downsampled_away"] == 0
     assert json.loads((store_root / REPORT_FILE).read_text()) == report
 
@@ -358,7 +376,15 @@ def test_rlds_converts_tfrecord_shards(tmp_path):
         assert reader.metadata["file_path"] == DROID_PATH
 
     again = convert_rlds(shards, store_root, prep, progress=False)
-    assert again["written"] == 0 and again["present"] == 2 and again["skipped"] == 1
+    assert again["written"] == 0 and again["present"] == 2 and again["skipped"] == 2
+    failures = convert_rlds(shards, tmp_path / "all", prep, progress=False, successes_only=False)
+    assert failures["written"] == 3  # with --include-failures the failed one is converted too
+
+
+def test_a_span_ending_at_the_next_episodes_first_frame_is_refused(tmp_path):
+    # In a shared file the frame at to_timestamp is the next episode's first one.
+    with pytest.raises(SkipEpisode, match="video span too short"):
+        decode_span(tmp_path / "shared.mp4", np.array([0.0, 0.1, 0.2]), to_timestamp=0.2, fps=10)
 
 
 def test_rlds_without_tfrecord_names_the_extra(tmp_path, monkeypatch):

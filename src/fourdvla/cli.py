@@ -299,6 +299,7 @@ def _data_droid(args: argparse.Namespace) -> int:
         preprocessing=_preprocessing(args),
         cameras=tuple(c for c in args.cameras.split(",") if c),
         depth=args.depth,
+        successes_only=not args.include_failures,
     )
     report = convert_droid(
         args.root,
@@ -321,7 +322,9 @@ def _data_rgb_only(args: argparse.Namespace) -> int:
     if args.format == "lerobot":
         report = rgb_only.convert_lerobot_v3(args.path, args.out, _preprocessing(args))
     else:
-        report = rgb_only.convert_rlds([args.path], args.out, _preprocessing(args))
+        report = rgb_only.convert_rlds(
+            [args.path], args.out, _preprocessing(args), successes_only=not args.include_failures
+        )
     print(
         f"written {report['written']} episodes, {report['present']} already present, "
         f"skipped {report['skipped']}"
@@ -545,6 +548,11 @@ def build_parser() -> argparse.ArgumentParser:
     droid.add_argument("--workers", type=int, default=1)
     droid.add_argument("--episodes-per-shard", type=int, default=64)
     droid.add_argument("--limit", type=int, help="convert only the first N episodes")
+    droid.add_argument(
+        "--include-failures",
+        action="store_true",
+        help="convert failed demonstrations too (the paper pretrains on successes only)",
+    )
     preprocessing_options(droid)
     droid.set_defaults(run=_data_droid)
 
@@ -554,6 +562,11 @@ def build_parser() -> argparse.ArgumentParser:
     rgb.add_argument("format", choices=("lerobot", "rlds"))
     rgb.add_argument("path", help="LeRobot dataset root, or a folder / file of RLDS tfrecords")
     rgb.add_argument("--out", required=True, help="episode store to write into")
+    rgb.add_argument(
+        "--include-failures",
+        action="store_true",
+        help="RLDS: convert failed demonstrations too (the paper pretrains on successes only)",
+    )
     preprocessing_options(rgb)
     rgb.set_defaults(run=_data_rgb_only)
 

@@ -72,6 +72,8 @@ class DroidConversion:
         depth: "stereo" (SGBM on the pairs), "array" (a processed release's depth files) or
             "auto" (the array when the episode has one, else stereo).
         exterior_stereo / wrist_stereo: SGBM settings; the wrist camera sees nearer surfaces.
+        successes_only: skip failed demonstrations (metadata ``success: false``, or a
+            ``failure`` folder): the paper pretrains on DROID's 76k successful trajectories.
     """
 
     preprocessing: Preprocessing = field(default_factory=Preprocessing)
@@ -81,6 +83,7 @@ class DroidConversion:
     wrist_stereo: StereoMatcher = field(
         default_factory=lambda: StereoMatcher(min_depth=0.08, max_depth=1.5)
     )
+    successes_only: bool = True
 
     def __post_init__(self):
         unknown = [c for c in self.cameras if c not in CAMERAS]
@@ -149,6 +152,7 @@ class RawEpisode:
     serials: dict[str, str]  # store camera name -> serial
     trajectory: Trajectory
     extrinsics: dict[str, np.ndarray]  # h5 key -> (T, 6) or (T, 4, 4)
+    success: bool | None = None  # metadata "success", else a success/failure folder, else unknown
 
 
 def read_raw_episode(folder: str | Path) -> RawEpisode:
@@ -193,7 +197,13 @@ def read_raw_episode(folder: str | Path) -> RawEpisode:
     except ValueError as exc:
         raise DroidError(f"trajectory.h5: {exc}") from None
     serials = {cam: str(metadata[key]) for cam, key in METADATA_SERIAL_KEYS.items()}
-    return RawEpisode(folder, str(metadata["uuid"]), instruction, serials, trajectory, extrinsics)
+    success = metadata.get("success")
+    if success is None:  # the release files episodes under <lab>/success/ or <lab>/failure/
+        parts = set(folder.parts)
+        success = True if "success" in parts else False if "failure" in parts else None
+    success = None if success is None else bool(success)
+    uuid = str(metadata["uuid"])
+    return RawEpisode(folder, uuid, instruction, serials, trajectory, extrinsics, success)
 
 
 def camera_poses(raw: RawEpisode, camera: str, calibration: Calibration) -> tuple[np.ndarray, str]:
@@ -203,6 +213,12 @@ def camera_poses(raw: RawEpisode, camera: str, calibration: Calibration) -> tupl
     if camera == "wrist":
         offset = raw.extrinsics.get(f"{serial}_left_gripper_offset")
         if offset is not None:
+            offset = np.asarray(offset)
+            per_step = offset.ndim == (2 if offset.shape[-1] == 6 else 3)  # not one fixed pose
+            if per_step and len(offset) != steps:
+                raise DroidError(
+                    f"gripper offset of {serial} has {len(offset)} steps, trajectory {steps}"
+                )
             gripper = pose_matrix(raw.trajectory.ee_pose)
             return gripper @ pose_matrix(offset), "trajectory.h5 gripper offset x gripper pose"
     else:
@@ -332,6 +348,8 @@ def convert_episode(folder: str | Path, config: DroidConversion, calibration: Ca
     from fourdvla.data.store import Episode
 
     raw = read_raw_episode(folder)
+    if config.successes_only and raw.success is False:
+        raise DroidError("a failed demonstration (successes only, as the paper pretrains)")
     selection: Selection = select(raw.trajectory, config.preprocessing)
     if selection.dropped:
         raise DroidError(selection.dropped)

@@ -327,7 +327,8 @@ def decode_span(path: Path, times: np.ndarray, to_timestamp: float, fps: float) 
     import av
 
     tolerance = 0.5 / fps
-    if times[-1] >= to_timestamp + tolerance:
+    # A time at to_timestamp is the next episode's first frame in a shared file.
+    if times[-1] > to_timestamp - tolerance:
         raise SkipEpisode("video span too short", f"{path}: {times[-1]:.3f} s >= {to_timestamp} s")
     if not path.exists():
         raise SkipEpisode("video missing", str(path))
@@ -537,8 +538,12 @@ def _rlds_episode(
     index: int,
     preprocessing: Preprocessing,
     control_hz: float,
+    successes_only: bool = True,
 ) -> Episode:
     where = f"{path} record {index}"
+    file_path = _first_text(_byte_list(record.get("episode_metadata/file_path"))) or ""
+    if successes_only and "/failure/" in file_path:  # DROID files failures under <lab>/failure/
+        raise SkipEpisode("a failed demonstration", f"{where}: {file_path}")
     for key in (RLDS_POSE, RLDS_GRIPPER, *RLDS_CAMERAS.values()):
         if key not in record:
             raise SkipEpisode("missing feature", f"{where}: {key}")
@@ -572,7 +577,7 @@ def _rlds_episode(
         "control_hz": control_hz,
         "tfrecord": str(path),
         "record": index,
-        "file_path": _first_text(_byte_list(record.get("episode_metadata/file_path"))),
+        "file_path": file_path or None,
         "recording_folderpath": _first_text(
             _byte_list(record.get("episode_metadata/recording_folderpath"))
         ),
@@ -581,7 +586,7 @@ def _rlds_episode(
 
 
 def _rlds_items(
-    files: list[Path], preprocessing: Preprocessing, control_hz: float
+    files: list[Path], preprocessing: Preprocessing, control_hz: float, successes_only: bool
 ) -> Iterator[Item]:
     """(name, build) per record; a shard that cannot be read on gives one failing item."""
     tfrecord = _tfrecord()
@@ -589,7 +594,9 @@ def _rlds_items(
         count = 0
         try:
             for record in tfrecord.tfrecord_loader(str(path), None):
-                build = partial(_rlds_episode, record, path, count, preprocessing, control_hz)
+                build = partial(
+                    _rlds_episode, record, path, count, preprocessing, control_hz, successes_only
+                )
                 yield rlds_name(record, path, count), build
                 count += 1
         except Exception as exc:  # noqa: BLE001 - a corrupt shard is reported, the rest goes on
@@ -608,6 +615,7 @@ def convert_rlds(
     preprocessing: Preprocessing = PAPER_PREPROCESSING,
     progress: bool = True,
     control_hz: float = RLDS_CONTROL_HZ,
+    successes_only: bool = True,
 ) -> dict:
     """Convert DROID's RLDS release (TFRecord shards) into the episode store.
 
@@ -617,6 +625,8 @@ def convert_rlds(
         preprocessing: the paper's rules (``fourdvla.data.trajectory``).
         progress: show a tqdm bar.
         control_hz: the recording rate, for the timestamps (step i is at i / control_hz seconds).
+        successes_only: skip episodes whose ``file_path`` is under a ``failure`` folder (the
+            paper pretrains on DROID's successful trajectories).
 
     ``steps/observation/cartesian_position`` is the end-effector pose (xyz m, extrinsic xyz Euler
     rad, robot base frame), ``gripper_position`` 0 open .. 1 closed; the instruction is the first
@@ -626,5 +636,5 @@ def convert_rlds(
     """
     _tfrecord()
     files = tfrecord_files(paths)
-    items = _rlds_items(files, preprocessing, control_hz)
+    items = _rlds_items(files, preprocessing, control_hz, successes_only)
     return _convert(items, store_root, preprocessing, "rlds", None, progress)

@@ -47,8 +47,17 @@ class StereoMatcher:
         if self.block_size < 1 or self.block_size % 2 == 0:
             raise ValueError(f"block_size: must be odd and positive, got {self.block_size}")
 
+    def scale(self, fx: float, baseline: float) -> int:
+        """The power-of-two factor images are shrunk by before matching, so that the nearest
+        depth's disparity fits in ``max_disparities`` (1 when it already does)."""
+        factor = 1
+        while fx * baseline / self.min_depth / factor > self.max_disparities:
+            factor *= 2
+        return factor
+
     def disparities(self, fx: float, baseline: float) -> int:
-        needed = fx * baseline / self.min_depth
+        """The search range, pixels of the images as matched (after ``scale``)."""
+        needed = fx * baseline / self.min_depth / self.scale(fx, baseline)
         return int(min(self.max_disparities, 16 * math.ceil(needed / 16)))
 
 
@@ -65,6 +74,11 @@ def stereo_depth(
         left, right: (H, W, 3) uint8 rectified RGB images of the same size.
         fx: focal length of the rectified images, pixels.
         baseline: distance between the two optical centres, metres (> 0).
+
+    When the nearest depth wanted needs more disparity than ``max_disparities`` (a wrist camera
+    at full resolution), the pair is matched at 1/2, 1/4, ... of its size and the depth map
+    brought back to full size (nearest neighbour, so missing pixels stay missing): a capped
+    search would match near surfaces wrongly, not leave them out.
     """
     import cv2
 
@@ -75,6 +89,12 @@ def stereo_depth(
         raise ValueError(f"stereo frames must be (H, W, 3) uint8, got {left.shape} {left.dtype}")
     if not (fx > 0 and baseline > 0):
         raise ValueError(f"fx ({fx}) and baseline ({baseline}) must be positive")
+    height, width = left.shape[:2]
+    factor = matcher.scale(fx, baseline)
+    if factor > 1:
+        size = (max(1, width // factor), max(1, height // factor))
+        left, right = (cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in (left, right))
+        fx = fx * size[0] / width
     block = matcher.block_size
     sgbm = cv2.StereoSGBM_create(
         minDisparity=0,
@@ -100,7 +120,10 @@ def stereo_depth(
     with np.errstate(divide="ignore"):
         depth = np.where(disparity > 0, fx * baseline / disparity, 0.0)
     ok = (depth >= matcher.min_depth) & (depth <= matcher.max_depth)
-    return np.where(ok, depth, 0.0).astype(np.float32)
+    depth = np.where(ok, depth, 0.0).astype(np.float32)
+    if factor > 1:
+        depth = cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
+    return depth
 
 
 def depth_error(estimate: np.ndarray, truth: np.ndarray) -> dict[str, float]:
