@@ -44,7 +44,10 @@ def measure(checkpoint: str, on_worker: bool, results) -> None:
 
 
 def main() -> None:
+    import argparse
     import multiprocessing as mp
+
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help, no options
 
     import torch
 

@@ -38,6 +38,24 @@ def test_bad_arguments_are_clear_errors(capsys):
     assert "preset: unknown 'internvl9'" in capsys.readouterr().err
     assert main(["smoke", "--views", "agentview,side", "--steps", "1"]) == 2
     assert "unknown synthetic camera 'side'" in capsys.readouterr().err
+    assert main(["smoke", "--steps", "0"]) == 2
+    assert "steps: must be >= 1" in capsys.readouterr().err
+    assert main(["smoke", "--steps", "1", "--json", "/nonexistent/folder/x.json"]) == 2
+    assert "json: the folder of /nonexistent/folder/x.json does not exist" in (
+        capsys.readouterr().err
+    )
+
+
+def test_commands_refuse_what_they_would_ignore_or_lose(tmp_path, capsys):
+    missing = str(tmp_path / "missing.hdf5")
+    assert main(["data", "libero-render", missing, "--out", str(tmp_path / "store")]) == 2
+    assert f"files: {missing} does not exist" in capsys.readouterr().err
+    assert not (tmp_path / "store").exists()
+    ckpt = str(tmp_path)
+    assert main(["eval", "libero", ckpt, "--out", str(tmp_path / "e"), "--views", "train"]) == 2
+    assert "views: MV-Bench azimuths" in capsys.readouterr().err
+    assert main(["eval", "mvbench", ckpt, "--out", str(tmp_path / "e"), "--suite", "x"]) == 2
+    assert "suite: MV-Bench is libero_spatial" in capsys.readouterr().err
 
 
 def test_console_entry_point_is_installed():

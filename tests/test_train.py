@@ -1,3 +1,4 @@
+import importlib.util
 import json
 import os
 import signal
@@ -185,6 +186,9 @@ def test_bad_inputs_fail_before_any_work(store, tmp_path):
         )
     with pytest.raises(ValueError, match="not an episode store"):
         train(recipe, tmp_path, tmp_path / "y", progress=False)
+    if importlib.util.find_spec("wandb") is None:  # accelerate would drop the tracker silently
+        with pytest.raises(ValueError, match="wandb: the wandb package is not installed"):
+            train(recipe, store.root, tmp_path / "w", wandb=True, progress=False)
 
 
 def test_an_epoch_ends_with_its_partial_accumulation(store, tmp_path):

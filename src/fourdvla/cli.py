@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 DTYPES = {"float32": "float32", "bfloat16": "bfloat16"}
 
@@ -19,6 +20,10 @@ def _smoke(args: argparse.Namespace) -> int:
     from fourdvla.policy import FourDVLAPolicy
     from fourdvla.synthetic import synthetic_episode
 
+    if args.steps < 1:
+        raise ValueError(f"steps: must be >= 1, got {args.steps}")
+    if args.json and not Path(args.json).resolve().parent.is_dir():  # before the run, not after
+        raise ValueError(f"json: the folder of {args.json} does not exist")
     views = tuple(v for v in args.views.split(",") if v)
     start = time.perf_counter()
     model = FourDVLA.from_preset(
@@ -36,7 +41,8 @@ def _smoke(args: argparse.Namespace) -> int:
         f"{args.dtype}) built in {build_s:.2f} s; views {', '.join(views)}; window "
         f"{args.window}, frames {args.num_frames}; input {args.height}x{args.width} RGB-D"
     )
-    print(f"{'step':>4}  {'ms':>7}  {'history offsets':<18} action [dx dy dz dr dp dy g]")
+    header = "action [dx dy dz droll dpitch dyaw gripper]"
+    print(f"{'step':>4}  {'ms':>7}  {'history offsets':<18} {header}")
     latencies, actions = [], []
     for t, observation in enumerate(episode):
         tick = time.perf_counter()
@@ -93,7 +99,6 @@ def _rig_azimuths(text: str) -> tuple[int, ...]:
 
 def _sim_rig(args: argparse.Namespace) -> int:
     """Render every MV-Bench view with the robot base axes into one picture."""
-    from pathlib import Path
 
     from fourdvla.sim import LiberoEnv
     from fourdvla.sim.rig import LIBERO_TABLETOP_RIG, TEST_AZIMUTHS, contact_sheet
@@ -182,7 +187,6 @@ def record_jobs(args: argparse.Namespace) -> list:
 
 def _sim_record(args: argparse.Namespace) -> int:
     """Record scripted-expert (or replayed) episodes with calibrated RGB-D."""
-    from pathlib import Path
 
     from fourdvla.sim.record import record_all
 
@@ -239,13 +243,14 @@ def _data_info(args: argparse.Namespace) -> int:
 
 def _data_libero_render(args: argparse.Namespace) -> int:
     """Re-render LIBERO demo files with depth and calibration into an episode store."""
-    from pathlib import Path
 
     from fourdvla.data.libero import convert
 
     paths = []
     for item in args.files:
         p = Path(item)
+        if not p.exists():
+            raise ValueError(f"files: {p} does not exist")
         paths += sorted(p.glob("*.hdf5")) if p.is_dir() else [p]
     if not paths:
         raise ValueError("files: no LIBERO demo files given")
@@ -266,7 +271,7 @@ def _data_libero_render(args: argparse.Namespace) -> int:
     for reason, count in report["drop_reasons"].items():
         print(f"  dropped {count}: {reason}")
     (Path(args.out) / "libero_render_report.json").write_text(json.dumps(report, indent=2))
-    return 0
+    return 0 if report["written"] or report["present"] else 1  # nothing usable came out
 
 
 def _preprocessing(args: argparse.Namespace):
@@ -378,8 +383,12 @@ def _eval(args: argparse.Namespace) -> int:
         "tasks": parse_indices(args.tasks) if args.tasks else None,
     }
     if args.benchmark == "libero":
+        if args.views:
+            raise ValueError("views: MV-Bench azimuths; `eval libero` uses the model's own views")
         info = evaluate_libero(args.checkpoint, args.out, suite=args.suite, **common)
     else:
+        if args.suite != "libero_spatial":
+            raise ValueError("suite: MV-Bench is libero_spatial seen from the rig")
         azimuths = _rig_azimuths(args.views) if args.views else None
         info = evaluate_mvbench(args.checkpoint, args.out, azimuths=azimuths, **common)
     print(f"{'group':<16} {'task':>4} {'success %':>10} {'seeds mean +- std':>20}")
@@ -639,14 +648,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# The extra each command needs beyond the core package.
+EXTRAS = {"demo": "sim,train", "sim": "sim", "train": "train", "eval": "sim", "serve": "serve"}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    sub = getattr(args, "sim_command", None) or getattr(args, "data_command", None)
+    name = " ".join(filter(None, [args.command, sub]))
     try:
         return args.run(args)
-    except ValueError as exc:
-        sub = getattr(args, "sim_command", None) or getattr(args, "data_command", None)
-        name = " ".join(filter(None, [args.command, sub]))
+    except (ValueError, OSError) as exc:  # bad input, a missing or unwritable path
         print(f"fourdvla {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except ImportError as exc:  # an optional dependency: say which extra brings it
+        extra = EXTRAS.get(args.command, "all")
+        print(
+            f"fourdvla {name}: error: {exc}; install the {extra!r} extra "
+            f"(pip install -e '.[{extra}]')",
+            file=sys.stderr,
+        )
         return 2
 
 

@@ -20,6 +20,7 @@ batch), so a resumed run's losses match an uninterrupted one's.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import os
@@ -109,6 +110,8 @@ def train(
     resume_from = latest_checkpoint(out) if resume else None
     if resume and resume_from is None:
         raise ValueError(f"resume: {out} has no complete checkpoint")
+    if wandb and importlib.util.find_spec("wandb") is None:  # accelerate would drop it silently
+        raise ValueError("wandb: the wandb package is not installed (pip install -e '.[wandb]')")
     trackers = ["tensorboard"] + (["wandb"] if wandb else [])
     accelerator = Accelerator(
         # Without a GPU, several processes (torchrun / accelerate launch) train with gloo.
