@@ -146,6 +146,49 @@ def test_conversion_calibration_depth_and_preprocessing(release, tmp_path):
     assert np.abs(offset[:3, 3]).max() > 1e-3
 
 
+def test_the_other_calibration_forms(release, tmp_path):
+    # The superset file, a 4 x 4 entry, a right-camera-only entry and an episode's own
+    # intrinsics.json: each found, used and named.
+    from scipy.spatial.transform import Rotation
+
+    from fourdvla.sim.droid_layout import EXTERIOR_BASELINE, pose6
+
+    root, folders = release
+    folder = tmp_path / "raw" / "SIM" / "success" / "2026-12-12" / "ep1"
+    shutil.copytree(folders[1], folder)
+    uuid = json.loads(next(folder.glob("metadata_*.json")).read_text())["uuid"]
+    t = truth(folders[1])
+    ext1, ext2 = (t[f"{serial}_cam_to_base"][0] for serial in SERIALS[:2])
+    ext2_right = ext2.copy()
+    ext2_right[:3, 3] += EXTERIOR_BASELINE * ext2[:3, 0]  # the right eye, 12 cm along its +x
+    calibration = tmp_path / "calibration"
+    calibration.mkdir()
+    superset = {
+        uuid: {SERIALS[0]: ext1.tolist(), f"{SERIALS[1]}_right": pose6(ext2_right).tolist()}
+    }
+    (calibration / "cam2base_extrinsic_superset.json").write_text(json.dumps(superset))
+    published = json.loads((root / "calibration" / "intrinsics.json").read_text())[uuid]
+    (folder / "intrinsics.json").write_text(json.dumps(published))
+
+    config = DroidConversion(
+        preprocessing=CONFIG.preprocessing, cameras=("exterior_1", "exterior_2")
+    )
+    report = convert_droid(tmp_path / "raw", tmp_path / "out", config, calibration, progress=False)
+    assert report["written"] == 1, report["reasons"]
+    store = EpisodeStore(tmp_path / "out" / "shard-00000")
+    with store.open(store.names()[0]) as reader:
+        episode = reader.load()
+    sources = episode.metadata["calibration"]
+    assert sources["exterior_1"]["extrinsics"] == "cam2base_extrinsic_superset.json"
+    assert sources["exterior_2"]["extrinsics"] == "cam2base_extrinsic_superset.json (right camera)"
+    assert sources["exterior_1"]["intrinsics"] == "episode intrinsics.json"
+    np.testing.assert_allclose(episode.cameras["exterior_1"]["cam_to_base"][0], ext1, atol=1e-6)
+    # Moved to the left eye with the h5's own (noisy) left-right offset: within millimetres.
+    moved = episode.cameras["exterior_2"]["cam_to_base"][0]
+    assert np.abs(moved[:3, 3] - ext2[:3, 3]).max() < 5e-3
+    assert Rotation.from_matrix(moved[:3, :3] @ ext2[:3, :3].T).magnitude() < 1e-2
+
+
 def test_resume_after_interruption(release, tmp_path):
     root, _ = release
     out = tmp_path / "shards"
