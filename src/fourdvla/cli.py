@@ -99,7 +99,6 @@ def _rig_azimuths(text: str) -> tuple[int, ...]:
 
 def _sim_rig(args: argparse.Namespace) -> int:
     """Render every MV-Bench view with the robot base axes into one picture."""
-
     from fourdvla.sim import LiberoEnv
     from fourdvla.sim.rig import LIBERO_TABLETOP_RIG, TEST_AZIMUTHS, contact_sheet
 
@@ -187,7 +186,6 @@ def record_jobs(args: argparse.Namespace) -> list:
 
 def _sim_record(args: argparse.Namespace) -> int:
     """Record scripted-expert (or replayed) episodes with calibrated RGB-D."""
-
     from fourdvla.sim.record import record_all
 
     results = record_all(record_jobs(args), workers=args.workers)
@@ -243,7 +241,6 @@ def _data_info(args: argparse.Namespace) -> int:
 
 def _data_libero_render(args: argparse.Namespace) -> int:
     """Re-render LIBERO demo files with depth and calibration into an episode store."""
-
     from fourdvla.data.libero import convert
 
     paths = []
