@@ -29,6 +29,10 @@ import torch.nn.functional as F
 from scipy.spatial.transform import Rotation
 
 EULER = "xyz"
+# How an action's (or a pose's) three rotation values are parametrised; the data records which
+# (episode metadata "action_rotation"): "rotvec" is an axis-angle vector (robosuite / LIBERO's OSC
+# controller), "euler_xyz" scipy's extrinsic "xyz" Euler angles (the DROID conversion).
+ROTATION_FORMATS = ("rotvec", "euler_xyz")
 
 
 def _tensor(x) -> torch.Tensor:

@@ -29,6 +29,8 @@ import numpy as np
 from fourdvla.geometry import rigidity_error
 
 RIGID_TOLERANCE = 1e-3
+# One action: [dx, dy, dz, 3 rotation-delta values, gripper] in the robot base frame.
+ACTION_DIM = 7
 
 
 def _array(value, field: str) -> np.ndarray:
