@@ -8,11 +8,12 @@ import time
 
 import numpy as np
 import pytest
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 from test_data import make_episode
 
 from fourdvla.data.store import EpisodeStore
 from fourdvla.train import RECIPES, get_recipe, train
+from fourdvla.train.trainer import build_model
 
 FAST = [
     "batch_size=8",
@@ -203,3 +204,66 @@ def test_an_epoch_ends_with_its_partial_accumulation(store, tmp_path):
     ]
     assert [s["step"] for s in steps] == [1, 2, 3, 4, 5]
     assert {s["epoch"] for s in steps} == {0}
+
+
+def test_fine_tuning_a_checkpoint_takes_the_recipes_model_fields(store, tmp_path, caplog):
+    # Pretrain on one camera name with one set of sizes and k, then fine-tune on another.
+    exterior = EpisodeStore(tmp_path / "exterior", create=True)
+    for i in range(2):
+        episode = make_episode(steps=12, seed=i, views=("agentview",))
+        episode.cameras = {"exterior_1": episode.cameras.pop("agentview")}
+        exterior.write(f"ep{i}", episode)
+    pretrain = get_recipe("demo-cpu").override(
+        [
+            *FAST,
+            "max_steps=2",
+            "model.views=exterior_1",
+            "model.current_size=56,84",
+            "model.num_frames=6",
+            "model.lambda_d=1.0",
+        ]
+    )
+    train(pretrain, exterior.root, tmp_path / "pretrain", progress=False)
+    pretrained = weights(tmp_path / "pretrain")
+
+    finetune = get_recipe("demo-cpu").override(
+        [
+            *FAST,
+            "max_steps=2",
+            f"init_from={tmp_path / 'pretrain' / 'model'}",
+            "model.views=agentview",
+            "model.lambda_d=0.0",
+            "model.num_frames=3",
+            "model.chunk=4",
+            "model.crop_area=0.9",
+        ]
+    )
+    with caplog.at_level("WARNING", logger="fourdvla.model.modeling"):
+        model = build_model(finetune)
+    config = model.config
+    assert config.views == ("agentview",) and config.current_size == (112, 112)
+    assert (config.num_frames, config.lambda_d, config.chunk, config.crop_area) == (3, 0.0, 4, 0.9)
+    assert model.processor.config == config
+    state = model.state_dict()
+    # The backbone, spatial and temporal weights are the checkpoint's; only the resized head
+    # layer starts afresh, and the log names it.
+    for name, tensor in pretrained.items():
+        if name.startswith("action_head.2."):
+            assert state[name].shape[0] == 4 * 7 != tensor.shape[0]
+        else:
+            np.testing.assert_array_equal(state[name].numpy(), tensor.numpy(), err_msg=name)
+    assert "action_head.2.weight" in caplog.text and "vlm." not in caplog.text
+
+    train(finetune, store.root, tmp_path / "finetune", progress=False)
+    saved = json.loads((tmp_path / "finetune" / "model" / "config.json").read_text())
+    assert saved["views"] == ["agentview"] and saved["chunk"] == 4 and saved["num_frames"] == 3
+
+
+def test_a_checkpoint_that_lost_backbone_weights_is_refused(store, tmp_path):
+    run = tmp_path / "run"
+    train(get_recipe("demo-cpu").override([*FAST, "max_steps=1"]), store.root, run, progress=False)
+    state = weights(run)
+    del state["vlm.multi_modal_projector.linear_1.weight"]
+    save_file(state, run / "model" / "model.safetensors")
+    with pytest.raises(ValueError, match="weights do not match the config"):
+        build_model(get_recipe("demo-cpu").override([f"init_from={run / 'model'}", "model.chunk=2"]))

@@ -20,6 +20,7 @@ the 1B architecture).
 from __future__ import annotations
 
 import json
+import logging
 import math
 from contextlib import nullcontext
 from dataclasses import dataclass
@@ -38,6 +39,8 @@ from fourdvla.normalize import ActionNormalizer
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
+
+log = logging.getLogger(__name__)
 
 
 class SpatialEmbedding(nn.Module):
@@ -236,30 +239,51 @@ class FourDVLA(nn.Module):
 
     @classmethod
     def from_pretrained(
-        cls, directory: str | Path, dtype: torch.dtype | None = None, device=None
+        cls, directory: str | Path, dtype: torch.dtype | None = None, device=None, **overrides
     ) -> FourDVLA:
-        """Load a folder written by :meth:`save_pretrained` (safetensors only, never pickle)."""
+        """Load a folder written by :meth:`save_pretrained` (safetensors only, never pickle).
+
+        ``overrides`` are FourDVLAConfig fields applied to the checkpoint's config (fine-tuning a
+        pretrained model with other views, sizes, k, loss weights or head): the backbone always
+        comes from the checkpoint. A 4D part whose parameters no longer fit the new config (the
+        head's ``chunk``, the temporal table's ``window``, a spatial embedding switched on) is
+        freshly initialised and logged; everything else keeps the checkpoint's weights.
+        """
         from transformers.initialization import no_init_weights
 
         directory = Path(directory)
         missing = [f for f in (CONFIG_FILE, WEIGHTS_FILE) if not (directory / f).exists()]
         if missing:
             raise ValueError(f"checkpoint: {directory} is missing {', '.join(missing)}")
-        config = FourDVLAConfig.load(directory / CONFIG_FILE)
+        if "internvl" in overrides:
+            raise ValueError("overrides: the backbone (internvl) comes from the checkpoint")
+        config = FourDVLAConfig.load(directory / CONFIG_FILE).replace(**overrides)
         state = load_file(directory / WEIGHTS_FILE)
         dtype = dtype or state["action_query"].dtype
         processor = FourDVLAProcessor.from_pretrained(directory, config)
-        with no_init_weights():  # every weight is overwritten below
+        with no_init_weights():  # every backbone weight is overwritten below
             vlm = AutoModel.from_config(InternVLConfig(**config.internvl), dtype=dtype)
-            model = cls(config, vlm, processor)
+        # Outside no_init_weights: a 4D part the checkpoint cannot fill keeps a proper init.
+        model = cls(config, vlm, processor)
+        own = model.state_dict()
+        reinit = sorted(k for k in own if k not in state or state[k].shape != own[k].shape)
+        dropped = sorted(k for k in state if k not in own)
+        changed = [k for k in (*reinit, *dropped) if k.startswith("vlm.")]
+        if changed or ((reinit or dropped) and not overrides):
+            raise ValueError(
+                f"checkpoint: weights do not match the config (missing or resized {reinit[:5]},"
+                f" unexpected {dropped[:5]})"
+            )
+        if reinit or dropped:
+            log.warning(
+                "from_pretrained %s: re-initialised %s and dropped %s for the new config",
+                directory,
+                reinit or "nothing",
+                dropped or "nothing",
+            )
         # Copies (and casts) into the parameters; buffers that transformers keeps in float32,
         # such as the rotary frequencies, stay as they were built.
-        result = model.load_state_dict(state, strict=False)
-        if result.missing_keys or result.unexpected_keys:
-            raise ValueError(
-                f"checkpoint: weights do not match the config (missing {result.missing_keys[:5]},"
-                f" unexpected {result.unexpected_keys[:5]})"
-            )
+        model.load_state_dict({k: v for k, v in state.items() if k not in reinit}, strict=False)
         return model.to(device=device)
 
     # ----------------------------------------------------------------------------------- forward

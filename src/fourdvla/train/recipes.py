@@ -24,7 +24,10 @@ class Recipe:
         preset: model architecture (random init) when ``init_from`` is empty.
         init_from: a local InternVL checkpoint folder (transformers format: real VLM weights) or a
             fourdvla checkpoint folder (``config.json`` with ``internvl``) to start from.
-        model: FourDVLAConfig fields for the model (views, resolutions, window, k, lambda_d, ...).
+        model: FourDVLAConfig fields for the model (views, resolutions, window, k, lambda_d, ...);
+            with a fourdvla ``init_from`` they are applied over the checkpoint's config, and a
+            part they resize (the head's ``chunk``, the temporal table's ``window``) starts
+            afresh, named in the log.
         normalization: "bounds_q99" (fine-tuning) or "droid_scale" (pretraining).
         learning_rate / weight_decay / warmup_ratio: AdamW and the cosine schedule's warm-up
             (a fraction of the total steps).

@@ -50,7 +50,10 @@ def build_model(recipe: Recipe) -> FourDVLA:
         if not config.exists():
             raise ValueError(f"init_from: {path} has no config.json")
         if "internvl" in json.loads(config.read_text()):
-            return FourDVLA.from_pretrained(path, dtype=dtype)
+            # A fourdvla checkpoint (pretraining -> fine-tuning): its weights under the recipe's
+            # model fields; parts the new fields resize start from the recipe's seed.
+            torch.manual_seed(recipe.seed)
+            return FourDVLA.from_pretrained(path, dtype=dtype, **recipe.model)
         return FourDVLA.from_internvl(path, dtype=dtype, **recipe.model)
     return FourDVLA.from_preset(recipe.preset, dtype=dtype, seed=recipe.seed, **recipe.model)
 
