@@ -114,6 +114,7 @@ def test_conversion_calibration_depth_and_preprocessing(release, tmp_path):
         episode = reader.load()
     t = truth(folders[0])
     assert len(episode) == 5  # 9 rendered states less 3 held, minus the last (no target)
+    assert episode.metadata["action_rotation"] == "euler_xyz"
     sources = episode.metadata["calibration"]
     assert sources["exterior_1"]["extrinsics"] == "cam2base_extrinsics.json"
     assert sources["wrist"]["extrinsics"].startswith("trajectory.h5 gripper offset")

@@ -6,6 +6,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from fourdvla.geometry import (
+    ROTATION_FORMATS,
     backproject,
     change_robot_frame,
     crop_rgbd,
@@ -17,6 +18,7 @@ from fourdvla.geometry import (
     resize_intrinsics,
     resize_rgbd,
     rigidity_error,
+    rotation_from,
 )
 from fourdvla.synthetic import SyntheticScene
 
@@ -222,7 +224,9 @@ def test_change_robot_frame_matches_the_appendix_equations():
     ee = np.concatenate([rng.uniform(-1, 1, (4, 3)), rng.uniform(-1, 1, (4, 3))], axis=1)
     cams = np.stack([random_pose(rng) for _ in range(4)])
     inputs = [a.copy() for a in (action, ee, cams)]
-    out = change_robot_frame(q, t, action=action, ee_pose=ee, cam_to_base=cams)
+    out = change_robot_frame(
+        q, t, action=action, ee_pose=ee, cam_to_base=cams, action_rotation="euler_xyz"
+    )
     for passed, kept in zip((action, ee, cams), inputs, strict=True):
         np.testing.assert_array_equal(passed, kept)
     for i in range(4):
@@ -236,7 +240,48 @@ def test_change_robot_frame_matches_the_appendix_equations():
         np.testing.assert_allclose(out.cam_to_base[i, :3, :3], qm @ cams[i, :3, :3], atol=1e-12)
         np.testing.assert_allclose(out.cam_to_base[i, :3, 3], qm @ cams[i, :3, 3] + t, atol=1e-12)
     # Unset quantities stay None.
-    assert change_robot_frame(q, t, action=action).cam_to_base is None
+    assert change_robot_frame(q, t, action=action, action_rotation="rotvec").cam_to_base is None
+
+
+def test_the_rotation_delta_is_conjugated_in_the_datas_own_parametrisation():
+    # The example: the frame rotated by Rz(90 deg). As an axis-angle vector (LIBERO's OSC
+    # action) the delta's axis turns with the frame; Euler conjugation gives another vector.
+    q = Rotation.from_euler("z", 90, degrees=True)
+    action = np.array([0.1, 0.2, 0.3, 0.6, -0.4, 0.3, 1.0])
+    rotvec = change_robot_frame(q, np.zeros(3), action=action, action_rotation="rotvec").action
+    np.testing.assert_allclose(rotvec, [-0.2, 0.1, 0.3, 0.4, 0.6, 0.3, 1.0], atol=1e-12)
+    euler = change_robot_frame(q, np.zeros(3), action=action, action_rotation="euler_xyz").action
+    np.testing.assert_allclose(euler[3:6], [0.473, 0.547, 0.560], atol=1e-3)
+    # Each is the same physical rotation as the conjugated delta, read in its own format.
+    for fmt, out in (("rotvec", rotvec), ("euler_xyz", euler)):
+        expected = q * rotation_from(action[3:6], fmt) * q.inv()
+        assert (rotation_from(out[3:6], fmt) * expected.inv()).magnitude() < 1e-12
+    # A rotation vector beyond pi (a scaled controller command) is rotated, not wrapped.
+    big = np.array([0, 0, 0, 0, 0, 4.0, 0])
+    out = change_robot_frame(q, np.zeros(3), action=big, action_rotation="rotvec").action
+    np.testing.assert_allclose(out[3:6], [0, 0, 4.0], atol=1e-12)
+    with pytest.raises(ValueError, match="action_rotation: needed"):
+        change_robot_frame(q, np.zeros(3), action=action)
+    with pytest.raises(ValueError, match="not one of"):
+        change_robot_frame(q, np.zeros(3), action=action, action_rotation="quat")
+
+
+@pytest.mark.parametrize("fmt", ROTATION_FORMATS)
+def test_a_frame_change_and_its_inverse_round_trip(fmt):
+    rng = np.random.default_rng(8)
+    q, t = Rotation.random(random_state=rng), rng.uniform(-0.5, 0.5, 3)
+    action = np.c_[rng.uniform(-1, 1, (5, 6)), rng.integers(0, 2, (5, 1))]
+    ee = rng.uniform(-1, 1, (5, 6))
+    there = change_robot_frame(q, t, action=action, ee_pose=ee, action_rotation=fmt)
+    back = change_robot_frame(
+        q.inv(), -q.inv().apply(t), action=there.action, ee_pose=there.ee_pose, action_rotation=fmt
+    )
+    np.testing.assert_allclose(back.action, action, atol=1e-9)
+    for got, want in zip(back.ee_pose, ee, strict=True):  # Euler angles are equal as rotations
+        np.testing.assert_allclose(got[:3], want[:3], atol=1e-9)
+        assert (
+            rotation_from(got[3:], "euler_xyz") * rotation_from(want[3:], "euler_xyz").inv()
+        ).magnitude() < 1e-9
 
 
 def test_changed_camera_poses_move_the_backprojected_scene_rigidly():

@@ -299,6 +299,24 @@ def rigidity_error(pose) -> float:
     )
 
 
+def rotation_from(values, rotation: str) -> Rotation:
+    """(..., 3) rotation values in the format ``rotation`` (``ROTATION_FORMATS``) -> Rotation."""
+    if rotation == "rotvec":
+        return Rotation.from_rotvec(values)
+    if rotation == "euler_xyz":
+        return Rotation.from_euler(EULER, values)
+    raise ValueError(f"rotation: {rotation!r} is not one of {ROTATION_FORMATS}")
+
+
+def rotation_to(rot: Rotation, rotation: str) -> np.ndarray:
+    """Rotation -> (..., 3) values in the format ``rotation`` (``ROTATION_FORMATS``)."""
+    if rotation == "rotvec":
+        return rot.as_rotvec()
+    if rotation == "euler_xyz":
+        return rot.as_euler(EULER)
+    raise ValueError(f"rotation: {rotation!r} is not one of {ROTATION_FORMATS}")
+
+
 @dataclass(frozen=True)
 class FrameChange:
     """Quantities re-expressed in a rotated and translated robot frame (None where not given)."""
@@ -308,32 +326,52 @@ class FrameChange:
     cam_to_base: np.ndarray | None = None
 
 
-def change_robot_frame(q: Rotation, t, action=None, ee_pose=None, cam_to_base=None) -> FrameChange:
+def change_robot_frame(
+    q: Rotation,
+    t,
+    action=None,
+    ee_pose=None,
+    cam_to_base=None,
+    *,
+    action_rotation: str | None = None,
+    pose_rotation: str = "euler_xyz",
+) -> FrameChange:
     """The coordinate-system-chaos transforms of the paper's appendix (equation 6).
 
     The robot frame is rotated by ``q`` and translated by ``t`` (metres); a point p becomes
-    q p + t. With psi the extrinsic-"xyz" Euler-to-matrix map:
+    q p + t. With psi the map from three rotation values to a rotation matrix:
 
-    - action (..., 7) [dx, dy, dz, droll, dpitch, dyaw, gripper]: dx' = q dx,
-      dtheta' = psi^-1(q psi(dtheta) q^T), gripper unchanged;
-    - ee_pose (..., 6) [x, y, z, roll, pitch, yaw]: x' = q x + t, theta' = psi^-1(q psi(theta));
+    - action (..., 7) [dx, dy, dz, 3 rotation values, gripper] with ``action_rotation`` (required
+      with an action, since the data decides: "rotvec" for LIBERO's OSC actions, "euler_xyz" for
+      the DROID conversion): dx' = q dx, dtheta' = psi^-1(q psi(dtheta) q^T), gripper unchanged.
+      For a rotation vector this is dtheta' = q dtheta, linear, so it holds in any units (LIBERO's
+      controller units are a rotation vector scaled by 2); the paper's equation writes psi as
+      Euler angles, which is right only for data whose actions are Euler angles.
+    - ee_pose (..., 6) [x, y, z, 3 rotation values] with ``pose_rotation`` (the proprioception
+      of LIBERO and DROID episodes is position + extrinsic xyz Euler): x' = q x + t,
+      theta' = psi^-1(q psi(theta));
     - cam_to_base (..., 4, 4) [R | T]: R' = q R, T' = q T + t.
     """
     qm = q.as_matrix()
     t = np.asarray(t, dtype=np.float64)
     out = {}
     if action is not None:
+        if action_rotation is None:
+            raise ValueError(f"action_rotation: needed with an action, one of {ROTATION_FORMATS}")
         a = np.array(action, dtype=np.float64)
         flat = a.reshape(-1, a.shape[-1])
         flat[:, :3] = flat[:, :3] @ qm.T
-        delta = Rotation.from_euler(EULER, flat[:, 3:6])
-        flat[:, 3:6] = (q * delta * q.inv()).as_euler(EULER)
+        if action_rotation == "rotvec":  # q exp([r]) q^T = exp([q r]): exact at any scale
+            flat[:, 3:6] = flat[:, 3:6] @ qm.T
+        else:
+            delta = rotation_from(flat[:, 3:6], action_rotation)
+            flat[:, 3:6] = rotation_to(q * delta * q.inv(), action_rotation)
         out["action"] = flat.reshape(a.shape)
     if ee_pose is not None:
         p = np.array(ee_pose, dtype=np.float64)
         flat = p.reshape(-1, 6)
         flat[:, :3] = flat[:, :3] @ qm.T + t
-        flat[:, 3:6] = (q * Rotation.from_euler(EULER, flat[:, 3:6])).as_euler(EULER)
+        flat[:, 3:6] = rotation_to(q * rotation_from(flat[:, 3:6], pose_rotation), pose_rotation)
         out["ee_pose"] = flat.reshape(p.shape)
     if cam_to_base is not None:
         pose = np.array(cam_to_base, dtype=np.float64)

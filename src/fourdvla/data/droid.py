@@ -406,6 +406,7 @@ def convert_episode(folder: str | Path, config: DroidConversion, calibration: Ca
         "robot": "franka_panda",
         "control_hz": CONTROL_HZ,
         "action_units": "metres and radians, base frame (x15 / x5 by droid_scale at training)",
+        "action_rotation": "euler_xyz",  # R_target R_current^T as extrinsic xyz Euler angles
         "calibration": sources,
         "steps_recorded": len(trajectory),
         "stationary_removed": selection.stationary_removed,
