@@ -8,8 +8,9 @@ from helpers import small_model
 
 from fourdvla.data.dataset import EpisodeDataset
 from fourdvla.data.store import Episode, EpisodeError, EpisodeReader, EpisodeStore
-from fourdvla.geometry import backproject, crop_box
+from fourdvla.geometry import backproject, crop_box, look_at
 from fourdvla.normalize import ActionNormalizer
+from fourdvla.observation import validate_observation
 from fourdvla.sampling import memory_bank_sample, thumbnail_phi
 from fourdvla.synthetic import synthetic_episode
 
@@ -111,11 +112,11 @@ def test_bad_files_and_episodes(tmp_path):
         store.write("bad", bad)
     bad = make_episode()
     bad.cameras["agentview"]["cam_to_base"] = bad.cameras["agentview"]["cam_to_base"] * 2
-    with pytest.raises(EpisodeError, match="not rigid"):
+    with pytest.raises(EpisodeError, match="cam_to_base: not a rigid transform"):
         store.write("bad", bad)
     bad = make_episode()
     bad.cameras["agentview"]["cam_to_base"][3, :3, :3] *= 1.1  # one frame of ten
-    with pytest.raises(EpisodeError, match="not rigid"):
+    with pytest.raises(EpisodeError, match="cam_to_base: not a rigid transform"):
         store.write("bad", bad)
     bad = make_episode()
     bad.cameras["wrist"]["K"][4, 0, 0] = np.nan
@@ -137,10 +138,65 @@ def test_bad_files_and_episodes(tmp_path):
     bad.metadata["seed"] = np.int64(3)
     with pytest.raises(EpisodeError, match="metadata must be JSON-serialisable"):
         store.write("bad", bad)
+    bad = make_episode()
+    bad.metadata["action_rotation"] = "quaternion"
+    with pytest.raises(EpisodeError, match="action_rotation 'quaternion' is not one of"):
+        store.write("bad", bad)
     assert "bad" not in EpisodeStore(tmp_path)
     assert not list((tmp_path / "episodes").glob("*.partial"))
     with pytest.raises(ValueError, match="name"):
         store.write("../escape", make_episode())
+
+
+def _tilted(angle: float) -> np.ndarray:
+    """A camera pose whose rotation is off orthonormal by about ``angle``."""
+    pose = look_at([1, 0, 1], [0, 0, 0])
+    pose[:3, 0] += angle * pose[:3, 1]
+    return pose
+
+
+def _changed(matrix: np.ndarray, index: tuple[int, int], value: float) -> np.ndarray:
+    out = matrix.copy()
+    out[index] = value
+    return out
+
+
+K_GOOD = np.array([[30.0, 0, 32], [0, 30, 24], [0, 0, 1]])
+# Variations around a good camera. Until the store and the observation contract shared one check,
+# the store accepted the first three, which the contract then refused at serving time.
+CALIBRATIONS = {
+    "skewed row 1": (_changed(K_GOOD, (1, 0), 0.5), _tilted(0)),
+    "last row not 0 0 1": (_changed(K_GOOD, (2, 1), 1e-3), _tilted(0)),
+    "singular": (_changed(K_GOOD, (2, 2), 0.0), _tilted(0)),
+    "good": (K_GOOD, _tilted(0)),
+    "slightly off rigid": (K_GOOD, _tilted(5e-4)),
+    "not rigid": (K_GOOD, _tilted(5e-3)),
+    "negative fy": (_changed(K_GOOD, (1, 1), -30.0), _tilted(0)),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CALIBRATIONS))
+def test_the_store_and_the_observation_contract_accept_the_same_calibrations(tmp_path, case):
+    K, pose = CALIBRATIONS[case]
+    episode = make_episode(steps=3, views=("agentview",))
+    episode.cameras["agentview"]["K"] = np.repeat(K[None], 3, axis=0)
+    episode.cameras["agentview"]["cam_to_base"] = np.repeat(pose[None], 3, axis=0)
+    try:
+        EpisodeStore(tmp_path, create=True).write("one", episode)
+        stored = True
+    except EpisodeError as exc:
+        stored = False
+        assert "cameras/agentview/" in str(exc)
+    camera = {key: episode.cameras["agentview"][key][1] for key in ("rgb", "depth", "K")}
+    observation = {"instruction": "x", "cameras": {"agentview": {**camera, "cam_to_base": pose}}}
+    try:
+        validate_observation(observation)
+        served = True
+    except ValueError as exc:
+        served = False
+        assert "cameras['agentview']" in str(exc)
+    assert stored == served
+    assert stored == (case in ("good", "slightly off rigid"))
 
 
 def test_info_and_statistics(store):

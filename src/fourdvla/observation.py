@@ -47,13 +47,58 @@ def _array(value, field: str) -> np.ndarray:
     return value
 
 
-def _finite_matrix(value, field: str, shape: tuple[int, int]) -> np.ndarray:
-    matrix = _array(value, field)
-    if matrix.shape != shape:
-        raise ValueError(f"{field}: must have shape {shape}, got {matrix.shape}")
-    if not np.issubdtype(matrix.dtype, np.number) or not np.isfinite(matrix).all():
+def _finite(value, field: str, shape: tuple[int, ...]) -> np.ndarray:
+    array = _array(value, field)
+    if array.shape != shape:
+        raise ValueError(f"{field}: must have shape {shape}, got {array.shape}")
+    if not np.issubdtype(array.dtype, np.number) or not np.isfinite(array).all():
         raise ValueError(f"{field}: must be finite numbers")
-    return matrix.astype(np.float64)
+    return array.astype(np.float64)
+
+
+def validate_calibration(
+    K, cam_to_base, fields: tuple[str, str], steps: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Check one camera's calibration, or a stack of one per step: the one rule that the
+    observation contract and the episode store share, so stored data is never refused when it is
+    served.
+
+    Args:
+        K: (3, 3) intrinsics in pixels, or (steps, 3, 3): finite, of the pinhole form
+            [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (hence invertible,
+            det K = fx fy).
+        cam_to_base: (4, 4) camera-to-robot-base transform, or (steps, 4, 4): finite and rigid
+            within ``RIGID_TOLERANCE`` (``geometry.rigidity_error``) in every step.
+        fields: the names the errors give K and cam_to_base.
+        steps: None for one camera's arrays, else the length of the stacks.
+
+    Returns:
+        K and cam_to_base as float64 arrays.
+
+    Raises:
+        ValueError: naming the field.
+    """
+    lead = () if steps is None else (steps,)
+    K = _finite(K, fields[0], (*lead, 3, 3))
+    pinhole = (
+        np.allclose(K[..., 2, :], [0, 0, 1])
+        and (K[..., 1, 0] == 0).all()
+        and (K[..., 0, 0] > 0).all()
+        and (K[..., 1, 1] > 0).all()
+    )
+    if not pinhole:
+        raise ValueError(
+            f"{fields[0]}: not a pinhole intrinsics matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"
+            " with fx, fy > 0 (singular or malformed)"
+        )
+    pose = _finite(cam_to_base, fields[1], (*lead, 4, 4))
+    error = max(rigidity_error(p) for p in pose.reshape(-1, 4, 4))
+    if error > RIGID_TOLERANCE:
+        raise ValueError(
+            f"{fields[1]}: not a rigid transform (rotation not orthonormal with det +1, or last"
+            f" row not [0, 0, 0, 1]; error {error:.2g})"
+        )
+    return K, pose
 
 
 def validate_camera(camera, name: str) -> dict[str, np.ndarray]:
@@ -90,20 +135,9 @@ def validate_camera(camera, name: str) -> dict[str, np.ndarray]:
             "with 0 or NaN)"
         )
 
-    K = _finite_matrix(camera["K"], f"{where}['K']", (3, 3))
-    if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0 or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(
-            f"{where}['K']: not a pinhole intrinsics matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]"
-            " with fx, fy > 0 (singular or malformed)"
-        )
-
-    pose = _finite_matrix(camera["cam_to_base"], f"{where}['cam_to_base']", (4, 4))
-    error = rigidity_error(pose)
-    if error > RIGID_TOLERANCE:
-        raise ValueError(
-            f"{where}['cam_to_base']: not a rigid transform (rotation not orthonormal with det +1,"
-            f" or last row not [0, 0, 0, 1]; error {error:.2g})"
-        )
+    K, pose = validate_calibration(
+        camera["K"], camera["cam_to_base"], (f"{where}['K']", f"{where}['cam_to_base']")
+    )
     # Contiguous copies where needed: a flipped view (image[::-1], LIBERO's usual fix) has
     # negative strides, which torch cannot wrap.
     return {

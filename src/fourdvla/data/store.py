@@ -17,7 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fourdvla.geometry import rigidity_error
+from fourdvla.geometry import ROTATION_FORMATS
+from fourdvla.normalize import ActionStatistics
+from fourdvla.observation import ACTION_DIM, validate_calibration
 from fourdvla.sampling import thumbnail_phi
 
 EPISODE_FORMAT = "fourdvla.episode/1"
@@ -65,8 +67,10 @@ class Episode:
         if not isinstance(self.instruction, str) or not self.instruction.strip():
             raise EpisodeError(f"{where}: instruction must be a non-empty string")
         actions = np.asarray(self.actions)
-        if actions.ndim != 2 or actions.shape[1] != 7 or len(actions) == 0:
-            raise EpisodeError(f"{where}: actions must have shape (T, 7), got {actions.shape}")
+        if actions.ndim != 2 or actions.shape[1] != ACTION_DIM or len(actions) == 0:
+            raise EpisodeError(
+                f"{where}: actions must have shape (T, {ACTION_DIM}), got {actions.shape}"
+            )
         if not np.isfinite(actions).all():
             raise EpisodeError(f"{where}: actions must be finite")
         steps = len(actions)
@@ -85,6 +89,13 @@ class Episode:
             json.dumps(self.metadata)
         except (TypeError, ValueError) as exc:
             raise EpisodeError(f"{where}: metadata must be JSON-serialisable ({exc})") from None
+        if not isinstance(self.metadata, dict):
+            raise EpisodeError(f"{where}: metadata must be a dict")
+        rotation = self.metadata.get("action_rotation")  # optional: older data lacks it
+        if "action_rotation" in self.metadata and rotation not in ROTATION_FORMATS:
+            raise EpisodeError(
+                f"{where}: metadata action_rotation {rotation!r} is not one of {ROTATION_FORMATS}"
+            )
         if not self.cameras:
             raise EpisodeError(f"{where}: no cameras")
         for name, cam in self.cameras.items():
@@ -104,19 +115,12 @@ class Episode:
                 raise EpisodeError(
                     f"{field_}/depth: shape {depth.shape} does not match rgb {rgb.shape[:3]}"
                 )
-            K = np.asarray(cam["K"], dtype=np.float64)
-            if K.shape[1:] != (3, 3):
-                raise EpisodeError(f"{field_}/K: must be (T, 3, 3)")
-            if not np.isfinite(K).all() or (K[:, 0, 0] <= 0).any() or (K[:, 1, 1] <= 0).any():
-                raise EpisodeError(f"{field_}/K: must be finite with fx, fy > 0")
-            poses = np.asarray(cam["cam_to_base"], dtype=np.float64)
-            if poses.shape[1:] != (4, 4):
-                raise EpisodeError(f"{field_}/cam_to_base: must be (T, 4, 4)")
-            if not np.isfinite(poses).all():
-                raise EpisodeError(f"{field_}/cam_to_base: must be finite")
-            worst = max(rigidity_error(p) for p in poses)
-            if worst > 1e-3:
-                raise EpisodeError(f"{field_}/cam_to_base: not rigid (error {worst:.2g})")
+            try:
+                validate_calibration(
+                    cam["K"], cam["cam_to_base"], (f"{field_}/K", f"{field_}/cam_to_base"), steps
+                )
+            except ValueError as exc:
+                raise EpisodeError(str(exc)) from None
 
 
 def encode_depth(depth: np.ndarray) -> np.ndarray:
@@ -364,8 +368,6 @@ class EpisodeStore:
     def action_statistics(self, names: Sequence[str] | None = None, recompute: bool = False):
         """q01 / q99 and the rest over every action of ``names`` (default: the whole store),
         cached in action_stats.json for as long as those episodes stay the same files."""
-        from fourdvla.normalize import ActionStatistics
-
         names = self.names() if names is None else sorted(names)
         unknown = [n for n in names if n not in self.index]
         if unknown:
