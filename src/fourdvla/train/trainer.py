@@ -26,6 +26,7 @@ import math
 import os
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -95,54 +96,34 @@ def latest_checkpoint(out: Path) -> Path | None:
     return path if (path / STATE_FILE).exists() else None
 
 
-def train(
-    recipe: Recipe,
-    data: str | Path,
-    out: str | Path,
-    resume: bool = False,
-    wandb: bool = False,
-    progress: bool = True,
-) -> dict:
-    """Train ``recipe`` on the episode store ``data``, writing to ``out``. Returns a summary."""
+def _accelerator(recipe: Recipe, out: Path, wandb: bool):
     from accelerate import Accelerator
-    from accelerate.utils import DataLoaderConfiguration, ProjectConfiguration, set_seed
-    from tqdm import tqdm
-    from transformers import get_cosine_schedule_with_warmup
+    from accelerate.utils import DataLoaderConfiguration, ProjectConfiguration
 
-    out = Path(out)
-    resume_from = latest_checkpoint(out) if resume else None
-    if resume and resume_from is None:
-        raise ValueError(f"resume: {out} has no complete checkpoint")
     if wandb and importlib.util.find_spec("wandb") is None:  # accelerate would drop it silently
         raise ValueError("wandb: the wandb package is not installed (pip install -e '.[wandb]')")
-    trackers = ["tensorboard"] + (["wandb"] if wandb else [])
     accelerator = Accelerator(
         # Without a GPU, several processes (torchrun / accelerate launch) train with gloo.
         cpu=not torch.cuda.is_available(),
         mixed_precision=recipe.precision,
         gradient_accumulation_steps=recipe.grad_accumulation,
-        log_with=trackers,
+        log_with=["tensorboard"] + (["wandb"] if wandb else []),
         project_config=ProjectConfiguration(project_dir=str(out), logging_dir=str(out)),
         # The DataLoader's batch is the global micro-batch, split over the processes, so one and
         # several processes see the same samples at every step.
         dataloader_config=DataLoaderConfiguration(split_batches=True, use_seedable_sampler=True),
     )
-    micro_batch = recipe.batch_size // recipe.grad_accumulation
-    if micro_batch % accelerator.num_processes:
+    if (recipe.batch_size // recipe.grad_accumulation) % accelerator.num_processes:
         raise ValueError(
-            f"batch_size / grad_accumulation = {micro_batch} does not split over "
-            f"{accelerator.num_processes} processes"
+            f"batch_size / grad_accumulation = {recipe.batch_size // recipe.grad_accumulation} "
+            f"does not split over {accelerator.num_processes} processes"
         )
-    set_seed(recipe.seed)
-    if not torch.cuda.is_available():
-        # On CPU the loader workers and the training processes share the cores; more torch
-        # threads than free cores make every matmul wait on a descheduled thread.
-        cores = (os.cpu_count() or 1) // accelerator.num_processes
-        torch.set_num_threads(max(1, cores - recipe.num_workers))
+    return accelerator
 
-    model = build_model(recipe)
-    streaming = is_sharded(data)
-    if streaming:
+
+def _loader(recipe: Recipe, data, model: FourDVLA, accelerator, micro_batch: int):
+    """(dataset, loader, streaming) for an episode store or a sharded conversion."""
+    if is_sharded(data):
         # A sharded conversion (DROID): each process streams its own shards, so the loader is
         # per process and is not handed to accelerate (which would read and split one stream).
         dataset = ShardStream(
@@ -159,24 +140,177 @@ def train(
         loader = torch.utils.data.DataLoader(
             dataset, batch_size=None, num_workers=recipe.num_workers
         )
-    else:
-        dataset = EpisodeDataset(
-            EpisodeStore(data),
-            model.processor,
-            normalization=recipe.normalization,
-            augment=recipe.augment,
-            seed=recipe.seed,
+        return dataset, loader, True
+    dataset = EpisodeDataset(
+        EpisodeStore(data),
+        model.processor,
+        normalization=recipe.normalization,
+        augment=recipe.augment,
+        seed=recipe.seed,
+    )
+    check_dataset(dataset, model)
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_size=micro_batch,
+        shuffle=True,
+        drop_last=True,
+        num_workers=recipe.num_workers,
+        collate_fn=dataset.collate,
+        # Not persistent: workers restart each epoch and so see the epoch's augmentation seed.
+    )
+    return dataset, loader, False
+
+
+@dataclass
+class _Run:
+    """One training run's moving parts and position (step, epoch, batch in the epoch)."""
+
+    recipe: Recipe
+    out: Path
+    accelerator: object
+    model: torch.nn.Module  # as accelerate prepared it
+    unwrapped: FourDVLA
+    optimizer: torch.optim.Optimizer
+    scheduler: object
+    dataset: object
+    loader: torch.utils.data.DataLoader
+    streaming: bool
+    total_steps: int
+    step: int = 0
+    epoch: int = 0
+    skip: int = 0  # optimizer steps of the epoch a resumed run has already done
+
+    @property
+    def micro_batch(self) -> int:
+        return self.recipe.batch_size // self.recipe.grad_accumulation
+
+    def resume(self, checkpoint: Path) -> None:
+        state = json.loads((checkpoint / STATE_FILE).read_text())
+        self.accelerator.load_state(str(checkpoint))
+        reloaded = FourDVLA.from_pretrained(checkpoint / "model", dtype=torch.float32)
+        self.unwrapped.load_state_dict(reloaded.state_dict())
+        self.step, self.epoch, self.skip = state["step"], state["epoch"], state["batch_in_epoch"]
+
+    def checkpoint(self, batch_in_epoch: int) -> None:
+        """Write checkpoints/step_<n> through a temporary folder, then point ``latest`` at it."""
+        accelerator = self.accelerator
+        root = self.out / CHECKPOINTS
+        name = f"step_{self.step:07d}"
+        tmp = root / f".tmp_{name}"
+        if accelerator.is_main_process:
+            shutil.rmtree(tmp, ignore_errors=True)
+            tmp.mkdir(parents=True)
+        accelerator.wait_for_everyone()
+        accelerator.save_state(str(tmp))
+        if accelerator.is_main_process:
+            self.unwrapped.save_pretrained(tmp / "model")
+            state = {
+                "step": self.step,
+                "epoch": self.epoch,
+                "batch_in_epoch": batch_in_epoch,
+                "total_steps": self.total_steps,
+                "recipe": self.recipe.name,
+            }
+            (tmp / STATE_FILE).write_text(json.dumps(state, indent=2))
+            shutil.rmtree(root / name, ignore_errors=True)
+            os.replace(tmp, root / name)
+            pointer = root / f".{LATEST}.tmp"
+            pointer.write_text(name)
+            os.replace(pointer, root / LATEST)
+        accelerator.wait_for_everyone()
+
+    def open_metrics(self):
+        """metrics.jsonl for appending (main process only), less what a killed run logged after
+        its last checkpoint."""
+        if not self.accelerator.is_main_process:
+            return None
+        path = self.out / "metrics.jsonl"
+        kept = []
+        if path.exists():
+            kept = [
+                line
+                for line in path.read_text().splitlines()
+                if line and json.loads(line)["step"] <= self.step
+            ]
+        path.write_text("".join(line + "\n" for line in kept))
+        return open(path, "a")
+
+    def log(self, metrics, bar, sums: dict, rate: float) -> None:
+        """Average one step's loss terms over accumulation and processes; log and show them."""
+        accelerator, recipe = self.accelerator, self.recipe
+        terms = {
+            # On the accelerator's device: NCCL cannot reduce CPU tensors.
+            k: float(
+                accelerator.reduce(
+                    torch.tensor(v / recipe.grad_accumulation, device=accelerator.device), "mean"
+                )
+            )
+            for k, v in sums.items()
+        }
+        record = {
+            "step": self.step,
+            "epoch": self.epoch,
+            **terms,
+            "lr": self.scheduler.get_last_lr()[0],
+            "samples_per_s": rate,
+        }
+        if metrics is not None:
+            metrics.write(json.dumps(record) + "\n")
+            metrics.flush()
+        if self.step % recipe.log_every == 0 or self.step == self.total_steps:
+            accelerator.log(
+                {f"train/{k}": v for k, v in record.items() if k != "step"}, step=self.step
+            )
+        bar.set_postfix(
+            {k: f"{terms[k]:.3f}" for k in ("loss", "translation", "rotation", "gripper")}
+            | {"s/s": f"{rate:.1f}"}
         )
-        check_dataset(dataset, model)
-        loader = torch.utils.data.DataLoader(
-            dataset,
-            batch_size=micro_batch,
-            shuffle=True,
-            drop_last=True,
-            num_workers=recipe.num_workers,
-            collate_fn=dataset.collate,
-            # Not persistent: workers restart each epoch and so see the epoch's augmentation seed.
-        )
+
+    def epoch_steps(self, metrics, bar, tick: float, samples: int) -> int:
+        """Run the current epoch until it ends or the last step; returns the samples seen."""
+        recipe, accelerator, model = self.recipe, self.accelerator, self.model
+        if not self.streaming:
+            self.loader.set_epoch(self.epoch)
+        self.dataset.set_epoch(self.epoch)
+        batches = accelerator.skip_first_batches(self.loader, self.skip * recipe.grad_accumulation)
+        batch_in_epoch, self.skip = self.skip, 0
+        sums: dict[str, float] = {}
+        for inputs in batches:
+            if self.streaming:
+                inputs = inputs.to(accelerator.device)
+            with accelerator.accumulate(model):
+                output = model(inputs)
+                accelerator.backward(output.loss)
+                if accelerator.sync_gradients:
+                    accelerator.clip_grad_norm_(model.parameters(), recipe.max_grad_norm)
+                self.optimizer.step()
+                self.scheduler.step()
+                self.optimizer.zero_grad()
+            for key, value in output.losses.items():
+                sums[key] = sums.get(key, 0.0) + float(value.detach())
+            samples += self.micro_batch
+            if not accelerator.sync_gradients:
+                continue
+            self.step += 1
+            batch_in_epoch += 1
+            self.log(metrics, bar, sums, samples / (time.perf_counter() - tick))
+            sums = {}
+            bar.update()
+            if self.step % recipe.checkpoint_every == 0 or self.step == self.total_steps:
+                self.checkpoint(batch_in_epoch)
+            if self.step >= self.total_steps:
+                return samples
+        self.epoch += 1
+        return samples
+
+
+def _prepare(recipe: Recipe, data, out: Path, accelerator) -> _Run:
+    """Model, data, optimizer and schedule, prepared by accelerate."""
+    from transformers import get_cosine_schedule_with_warmup
+
+    micro_batch = recipe.batch_size // recipe.grad_accumulation
+    model = build_model(recipe)
+    dataset, loader, streaming = _loader(recipe, data, model, accelerator, micro_batch)
     model.processor.normalizer = dataset.normalizer  # travels with every checkpoint
     if len(loader) == 0:
         raise ValueError(f"data: {len(dataset)} samples are fewer than one batch of {micro_batch}")
@@ -199,19 +333,50 @@ def train(
         model, optimizer, loader, scheduler = accelerator.prepare(
             model, optimizer, loader, scheduler
         )
-    unwrapped = accelerator.unwrap_model(model)
-
     # Model weights go into the checkpoint's from_pretrained folder, not accelerate's files.
     accelerator.register_save_state_pre_hook(lambda models, weights, _: weights.clear())
     accelerator.register_load_state_pre_hook(lambda models, _: models.clear())
+    return _Run(
+        recipe=recipe,
+        out=out,
+        accelerator=accelerator,
+        model=model,
+        unwrapped=accelerator.unwrap_model(model),
+        optimizer=optimizer,
+        scheduler=scheduler,
+        dataset=dataset,
+        loader=loader,
+        streaming=streaming,
+        total_steps=total_steps,
+    )
 
-    step, start_epoch, skip = 0, 0, 0
+
+def train(
+    recipe: Recipe,
+    data: str | Path,
+    out: str | Path,
+    resume: bool = False,
+    wandb: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Train ``recipe`` on the episode store ``data``, writing to ``out``. Returns a summary."""
+    from accelerate.utils import set_seed
+    from tqdm import tqdm
+
+    out = Path(out)
+    resume_from = latest_checkpoint(out) if resume else None
+    if resume and resume_from is None:
+        raise ValueError(f"resume: {out} has no complete checkpoint")
+    accelerator = _accelerator(recipe, out, wandb)
+    set_seed(recipe.seed)
+    if not torch.cuda.is_available():
+        # On CPU the loader workers and the training processes share the cores; more torch
+        # threads than free cores make every matmul wait on a descheduled thread.
+        cores = (os.cpu_count() or 1) // accelerator.num_processes
+        torch.set_num_threads(max(1, cores - recipe.num_workers))
+    run = _prepare(recipe, data, out, accelerator)
     if resume_from is not None:
-        state = json.loads((resume_from / STATE_FILE).read_text())
-        accelerator.load_state(str(resume_from))
-        reloaded = FourDVLA.from_pretrained(resume_from / "model", dtype=torch.float32)
-        unwrapped.load_state_dict(reloaded.state_dict())
-        step, start_epoch, skip = state["step"], state["epoch"], state["batch_in_epoch"]
+        run.resume(resume_from)
     if accelerator.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2))
@@ -221,126 +386,30 @@ def train(
             k: v for k, v in recipe.to_dict().items() if isinstance(v, (int, float, str, bool))
         },
     )
-
-    def checkpoint(epoch: int, batch_in_epoch: int) -> None:
-        root = out / CHECKPOINTS
-        name = f"step_{step:07d}"
-        tmp = root / f".tmp_{name}"
-        if accelerator.is_main_process:
-            shutil.rmtree(tmp, ignore_errors=True)
-            tmp.mkdir(parents=True)
-        accelerator.wait_for_everyone()
-        accelerator.save_state(str(tmp))
-        if accelerator.is_main_process:
-            unwrapped.save_pretrained(tmp / "model")
-            state = {
-                "step": step,
-                "epoch": epoch,
-                "batch_in_epoch": batch_in_epoch,
-                "total_steps": total_steps,
-                "recipe": recipe.name,
-            }
-            (tmp / STATE_FILE).write_text(json.dumps(state, indent=2))
-            shutil.rmtree(root / name, ignore_errors=True)
-            os.replace(tmp, root / name)
-            pointer = root / f".{LATEST}.tmp"
-            pointer.write_text(name)
-            os.replace(pointer, root / LATEST)
-        accelerator.wait_for_everyone()
-
-    metrics = None
-    if accelerator.is_main_process:
-        path = out / "metrics.jsonl"
-        kept = []
-        if path.exists():  # drop what a killed run logged after its last checkpoint
-            kept = [
-                line
-                for line in path.read_text().splitlines()
-                if line and json.loads(line)["step"] <= step
-            ]
-        path.write_text("".join(line + "\n" for line in kept))
-        metrics = open(path, "a")
+    metrics = run.open_metrics()
     bar = tqdm(
-        total=total_steps,
-        initial=step,
+        total=run.total_steps,
+        initial=run.step,
         desc=recipe.name,
         dynamic_ncols=True,
         disable=not (progress and accelerator.is_main_process),
     )
-    epoch = start_epoch
     tick, samples = time.perf_counter(), 0
-    model.train()
-    while step < total_steps:
-        if not streaming:
-            loader.set_epoch(epoch)
-        dataset.set_epoch(epoch)
-        batches = accelerator.skip_first_batches(loader, skip * recipe.grad_accumulation)
-        batch_in_epoch = skip
-        skip = 0
-        sums: dict[str, float] = {}
-        for inputs in batches:
-            if streaming:
-                inputs = inputs.to(accelerator.device)
-            with accelerator.accumulate(model):
-                output = model(inputs)
-                accelerator.backward(output.loss)
-                if accelerator.sync_gradients:
-                    accelerator.clip_grad_norm_(model.parameters(), recipe.max_grad_norm)
-                optimizer.step()
-                scheduler.step()
-                optimizer.zero_grad()
-            for key, value in output.losses.items():
-                sums[key] = sums.get(key, 0.0) + float(value.detach())
-            samples += micro_batch
-            if not accelerator.sync_gradients:
-                continue
-            step += 1
-            batch_in_epoch += 1
-            terms = {k: v / recipe.grad_accumulation for k, v in sums.items()}
-            terms = {
-                # On the accelerator's device: NCCL cannot reduce CPU tensors.
-                k: float(accelerator.reduce(torch.tensor(v, device=accelerator.device), "mean"))
-                for k, v in terms.items()
-            }
-            sums = {}
-            rate = samples / (time.perf_counter() - tick)
-            record = {
-                "step": step,
-                "epoch": epoch,
-                **terms,
-                "lr": scheduler.get_last_lr()[0],
-                "samples_per_s": rate,
-            }
-            if metrics is not None:
-                metrics.write(json.dumps(record) + "\n")
-                metrics.flush()
-            if step % recipe.log_every == 0 or step == total_steps:
-                accelerator.log(
-                    {f"train/{k}": v for k, v in record.items() if k != "step"}, step=step
-                )
-            bar.set_postfix(
-                {k: f"{terms[k]:.3f}" for k in ("loss", "translation", "rotation", "gripper")}
-                | {"s/s": f"{rate:.1f}"}
-            )
-            bar.update()
-            if step % recipe.checkpoint_every == 0 or step == total_steps:
-                checkpoint(epoch, batch_in_epoch)
-            if step >= total_steps:
-                break
-        else:
-            epoch += 1
+    run.model.train()
+    while run.step < run.total_steps:
+        samples = run.epoch_steps(metrics, bar, tick, samples)
     bar.close()
     if accelerator.is_main_process:
         final = out / "model"
         shutil.rmtree(final, ignore_errors=True)
-        unwrapped.save_pretrained(final)
+        run.unwrapped.save_pretrained(final)
         metrics.close()
     accelerator.wait_for_everyone()
     accelerator.end_training()  # also ends the process group
     return {
-        "steps": step,
-        "epochs": epoch,
-        "samples": len(dataset),
-        "skipped_episodes": dataset.skipped,
+        "steps": run.step,
+        "epochs": run.epoch,
+        "samples": len(run.dataset),
+        "skipped_episodes": run.dataset.skipped,
         "model": str(out / "model"),
     }
