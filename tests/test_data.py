@@ -11,7 +11,8 @@ from fourdvla.data.store import Episode, EpisodeError, EpisodeReader, EpisodeSto
 from fourdvla.geometry import backproject, crop_box, look_at
 from fourdvla.normalize import ActionNormalizer
 from fourdvla.observation import validate_observation
-from fourdvla.sampling import memory_bank_sample, thumbnail_phi
+from fourdvla.policy import FourDVLAPolicy
+from fourdvla.sampling import memory_bank_sample, thumbnail_phi, uniform_sample
 from fourdvla.synthetic import synthetic_episode
 
 
@@ -243,6 +244,28 @@ def test_dataset_samples(store):
     # DROID scaling is selectable.
     droid = EpisodeDataset(store, model.processor, normalization="droid_scale")
     np.testing.assert_allclose(droid[8 + 7].actions[0, :3], actions[7, :3] * 15, rtol=1e-5)
+
+
+@pytest.mark.parametrize("sampler", ["mbs", "uniform"])
+def test_dataset_and_policy_choose_the_same_history(tmp_path, sampler):
+    store = EpisodeStore(tmp_path, create=True)
+    store.write("long", make_episode(steps=14, views=("agentview",)))
+    model = small_model(window=5, num_frames=3, sampler=sampler)
+    dataset = EpisodeDataset(store, model.processor)
+    policy = FourDVLAPolicy(model)
+    with store.open("long") as reader:
+        for t in range(len(reader)):
+            observation = {
+                "instruction": reader.instruction,
+                "cameras": {"agentview": reader.frame("agentview", t)},
+            }
+            policy.prepare(observation)  # the offsets are chosen here; no forward pass needed
+            assert dataset[t].history_offsets == policy.last_offsets[1:], t
+            assert policy.last_offsets[0] == 0
+    # The window slid over frames that differ: memory bank sampling is not uniform here.
+    if sampler == "mbs":
+        chosen = [dataset.history_offsets("long", t) for t in range(5, 14)]
+        assert any(offsets != uniform_sample(5, 3) for offsets in chosen)
 
 
 def test_random_crop_keeps_the_geometry(store):

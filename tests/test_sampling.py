@@ -3,7 +3,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fourdvla.sampling import cosine, memory_bank_sample, thumbnail_phi, uniform_sample
+from fourdvla.model.configuration import FourDVLAConfig
+from fourdvla.sampling import (
+    cosine,
+    history_offsets,
+    memory_bank_sample,
+    thumbnail_phi,
+    uniform_sample,
+)
 
 
 def cosine_of(fa, fb):
@@ -122,3 +129,16 @@ def test_thumbnail_phi():
     assert cosine(phi, thumbnail_phi(other)) < 0.5
     assert thumbnail_phi(np.stack([image, other])).shape == (2, 768)
     assert cosine(np.zeros(3), np.ones(3)) == 0.0
+
+
+@pytest.mark.parametrize("sampler", ["mbs", "uniform"])
+def test_history_offsets_read_the_window_of_the_newest_frames(sampler):
+    needs = FourDVLAConfig.from_preset("tiny", window=6, num_frames=3, sampler=sampler).data_needs()
+    features = np.random.default_rng(3).normal(size=(15, 8))  # row j: frame t - j
+    got = history_offsets(needs, features)
+    assert got == history_offsets(needs, features[:6])  # frames beyond the window play no part
+    if sampler == "mbs":
+        assert got == memory_bank_sample(features[:6], 3)
+    else:
+        assert got == uniform_sample(6, 3) == [0, 2, 5]
+    assert history_offsets(needs, features[:2]) == [0, 1]  # early steps: the frames so far

@@ -26,7 +26,7 @@ from fourdvla.model.modeling import FourDVLA
 from fourdvla.model.processor import Sample, ViewInputs
 from fourdvla.normalize import GRIPPER
 from fourdvla.observation import validate_observation
-from fourdvla.sampling import memory_bank_sample, thumbnail_phi, uniform_sample
+from fourdvla.sampling import history_offsets, thumbnail_phi
 
 
 @dataclass
@@ -84,10 +84,8 @@ class FourDVLAPolicy:
         return [f for f in self._frames if f.pending]
 
     def _select(self) -> list[int]:
-        k = self.config.num_frames
-        if self.config.sampler == "uniform":
-            return uniform_sample(len(self._frames), k)
-        return memory_bank_sample(np.stack([f.phi for f in self._frames]), k)
+        # The window holds the newest frame first, as history_offsets reads it.
+        return history_offsets(self.config.data_needs(), np.stack([f.phi for f in self._frames]))
 
     @torch.no_grad()
     def step(self, observation: dict) -> np.ndarray:

@@ -16,10 +16,14 @@ samples with the thumbnail phi stored in each episode.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+if TYPE_CHECKING:  # a runtime import would load the model package (transformers) with the data
+    from fourdvla.model.configuration import DataNeeds
 
 Similarity = Callable[[np.ndarray, np.ndarray], float]
 
@@ -111,3 +115,18 @@ def uniform_sample(n: int, k: int) -> list[int]:
     if k == 1:
         return [0]
     return sorted({round(x) for x in np.linspace(0, n - 1, k)})
+
+
+def history_offsets(needs: DataNeeds, recent_phi: np.ndarray) -> list[int]:
+    """The offsets kept at step t by the model's sampler, 0 first: the one choice the training
+    dataset and the streaming policy both make, so training and inference see alike histories.
+
+    Args:
+        needs: the model's ``DataNeeds`` (sampler, window, num_frames).
+        recent_phi: (m, d) phi features of the episode's frames up to t, newest first (row j is
+            frame t - j); the window is the first ``min(m, needs.window)`` rows.
+    """
+    n = min(len(recent_phi), needs.window)
+    if needs.sampler == "uniform":
+        return uniform_sample(n, needs.num_frames)
+    return memory_bank_sample(recent_phi[:n], needs.num_frames)

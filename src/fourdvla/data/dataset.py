@@ -9,7 +9,10 @@ One sample is one step t of one episode, in the model's input form (``fourdvla.m
 - patch points and masks (from depth, K and cam_to_base), the offsets, the prompt;
 - the normalised action targets a_t .. a_{t+chunk-1} (the last action repeats past the end).
 
-Augmentation (training only): OpenVLA's random crop, a box covering ``config.crop_area`` of the
+What a sample holds comes from the model's config alone (``FourDVLAConfig.data_needs``, read
+through the processor), so the data cannot be set up for another model than the one it feeds.
+
+Augmentation (training only): OpenVLA's random crop, a box covering ``crop_area`` of the
 image at a random place, then resized to the model's resolution; K is shifted with the crop so the
 3D points stay right. One crop box per camera per sample, shared by that camera's history frames.
 Without augmentation the processor takes the centre box, as at inference.
@@ -27,13 +30,13 @@ from fourdvla.data.store import EpisodeError, EpisodeReader, EpisodeStore
 from fourdvla.geometry import crop_box
 from fourdvla.model.processor import FourDVLAProcessor, Sample
 from fourdvla.normalize import ActionNormalizer
-from fourdvla.sampling import memory_bank_sample, uniform_sample
+from fourdvla.sampling import history_offsets
 
 MAX_OPEN_FILES = 64
 
 
 class EpisodeDataset(torch.utils.data.Dataset):
-    """Samples for ``processor.config`` from the episodes of ``store``.
+    """Samples for ``processor.config`` (its ``data_needs()``) from the episodes of ``store``.
 
     Args:
         store: an EpisodeStore or its folder.
@@ -59,7 +62,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
     ):
         self.store = store if isinstance(store, EpisodeStore) else EpisodeStore(store)
         self.processor = processor
-        self.config = processor.config
+        self.needs = processor.config.data_needs()
         self.augment, self.seed = augment, seed
         self.skipped: list[tuple[str, str]] = []
         self.episodes: list[str] = []
@@ -92,7 +95,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
     def _check(self, name: str) -> str | None:
         if name not in self.store:
             return "not in the store"
-        missing = [v for v in self.config.views if v not in self.store.index[name]["cameras"]]
+        missing = [v for v in self.needs.views if v not in self.store.index[name]["cameras"]]
         if missing:
             return f"no camera {missing}"
         try:
@@ -131,36 +134,33 @@ class EpisodeDataset(torch.utils.data.Dataset):
         return self._readers[name]
 
     def history_offsets(self, name: str, t: int) -> list[int]:
-        """The kept offsets (0 first) for step t: the sampler over the window's cached phi."""
-        cfg = self.config
-        n = min(cfg.window, t + 1)
-        if cfg.sampler == "uniform":
-            return uniform_sample(n, cfg.num_frames)
-        key = f"{name}/{cfg.views[0]}"
+        """The kept offsets (0 first) for step t: the sampler over the cached phi of the window."""
+        primary = self.needs.views[0]
+        key = f"{name}/{primary}"
         if key not in self._phi:
-            self._phi[key] = self._reader(name).phi(cfg.views[0])
-        phi = self._phi[key]
-        return memory_bank_sample(phi[t - np.arange(n)], cfg.num_frames)
+            self._phi[key] = self._reader(name).phi(primary)
+        return history_offsets(self.needs, self._phi[key][t::-1])
 
     def __getitem__(self, index: int) -> Sample:
-        cfg = self.config
+        needs = self.needs
         name, t = self.locate(index)
         reader = self._reader(name)
         rng = np.random.default_rng([self.seed, self._epoch, index])
         boxes = {
-            view: crop_box(*reader.image_size(view), cfg.crop_area, rng) if self.augment else None
-            for view in cfg.views
+            view: crop_box(*reader.image_size(view), needs.crop_area, rng) if self.augment else None
+            for view in needs.views
         }
         current = [
-            self.processor.view(reader.frame(v, t), cfg.current_size, boxes[v]) for v in cfg.views
+            self.processor.view(reader.frame(v, t), needs.current_size, boxes[v])
+            for v in needs.views
         ]
-        offsets = self.history_offsets(name, t) if cfg.num_frames > 1 else [0]
-        primary = cfg.views[0]
+        offsets = self.history_offsets(name, t)
+        primary = needs.views[0]
         history = [
-            self.processor.view(reader.frame(primary, t - j), cfg.history_size, boxes[primary])
+            self.processor.view(reader.frame(primary, t - j), needs.history_size, boxes[primary])
             for j in offsets[1:]
         ]
-        steps = np.minimum(t + np.arange(cfg.chunk), len(reader) - 1)
+        steps = np.minimum(t + np.arange(needs.chunk), len(reader) - 1)
         actions = self.normalizer.normalize(reader.actions[steps])
         return Sample(
             input_ids=self.processor.prompt_ids(reader.instruction, len(history)),

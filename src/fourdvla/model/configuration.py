@@ -98,6 +98,34 @@ BACKBONES = {
 
 
 @dataclass(frozen=True)
+class DataNeeds:
+    """What one sample of a model is made of: the part of ``FourDVLAConfig`` that the data
+    pipeline and the policy read (``FourDVLAConfig.data_needs``), as LeRobot's datasets ask the
+    policy config for its delta indices, so data and model are never configured apart.
+
+    Attributes:
+        views: camera names of the current frame; the first, the primary view, is the only one
+            kept as history.
+        current_size / history_size: (height, width) in pixels of the current views and of the
+            history frames.
+        window: frames t, t-1, ..., t-window+1 the sampler chooses from; num_frames: k, the
+            frames kept, the current one included; sampler: "mbs" or "uniform".
+        chunk: action targets a_t .. a_{t+chunk-1}.
+        crop_area: fraction of the image's area each view is cropped to (random box in
+            training, centre box at inference).
+    """
+
+    views: tuple[str, ...]
+    current_size: tuple[int, int]
+    history_size: tuple[int, int]
+    window: int
+    num_frames: int
+    sampler: str
+    chunk: int
+    crop_area: float
+
+
+@dataclass(frozen=True)
 class FourDVLAConfig:
     """A 4D-VLA model: backbone, inputs, the 4D components, head and loss.
 
@@ -202,6 +230,10 @@ class FourDVLAConfig:
         """LLM tokens one image of ``size`` (height, width) becomes: 256 at 448, 64 at 224."""
         step = self.patch_size * self.shuffle
         return (size[0] // step) * (size[1] // step)
+
+    def data_needs(self) -> DataNeeds:
+        """The frames, sizes and action targets a sample of this model holds."""
+        return DataNeeds(**{f.name: getattr(self, f.name) for f in fields(DataNeeds)})
 
     @classmethod
     def from_preset(cls, name: str, **overrides) -> FourDVLAConfig:
