@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fourdvla.observation import ACTION_DIM
+
 MODES = ("bounds_q99", "droid_scale")
 GRIPPER = 6
 DROID_TRANSLATION_SCALE = 15.0
@@ -40,9 +42,9 @@ class ActionStatistics:
     def from_actions(cls, actions) -> ActionStatistics:
         """Statistics of (N, 7) actions (or (..., 7), flattened)."""
         a = np.asarray(actions, dtype=np.float64)
-        if a.ndim < 2 or a.shape[-1] != 7:
-            raise ValueError(f"actions: must have shape (N, 7), got {a.shape}")
-        a = a.reshape(-1, 7)
+        if a.ndim < 2 or a.shape[-1] != ACTION_DIM:
+            raise ValueError(f"actions: must have shape (N, {ACTION_DIM}), got {a.shape}")
+        a = a.reshape(-1, ACTION_DIM)
         if len(a) == 0 or not np.isfinite(a).all():
             raise ValueError("actions: need at least one action, all finite")
 
@@ -80,8 +82,10 @@ class ActionNormalizer:
             raise ValueError(f"scale: need {GRIPPER} factors, got {len(self.scale)}")
         if self.stats is not None:
             for name in ("mean", "std", "min", "max", "q01", "q99"):
-                if len(getattr(self.stats, name)) != 7:
-                    raise ValueError(f"stats.{name}: need 7 values (one per action dimension)")
+                if len(getattr(self.stats, name)) != ACTION_DIM:
+                    raise ValueError(
+                        f"stats.{name}: need {ACTION_DIM} values (one per action dimension)"
+                    )
 
     def _bounds(self):
         low = np.asarray(self.stats.q01[:GRIPPER])
@@ -91,8 +95,8 @@ class ActionNormalizer:
     def normalize(self, actions) -> np.ndarray:
         """Raw (..., 7) actions -> model targets (..., 7) float32."""
         a = np.array(actions, dtype=np.float64)
-        if a.shape[-1] != 7:
-            raise ValueError(f"actions: last dimension must be 7, got {a.shape}")
+        if a.shape[-1] != ACTION_DIM:
+            raise ValueError(f"actions: last dimension must be {ACTION_DIM}, got {a.shape}")
         if self.mode == "droid_scale":
             a[..., :GRIPPER] *= np.asarray(self.scale)
         else:
@@ -105,8 +109,8 @@ class ActionNormalizer:
     def unnormalize(self, targets) -> np.ndarray:
         """Model outputs (..., 7) -> raw actions (..., 7) float32 (gripper passed through)."""
         y = np.array(targets, dtype=np.float64)
-        if y.shape[-1] != 7:
-            raise ValueError(f"targets: last dimension must be 7, got {y.shape}")
+        if y.shape[-1] != ACTION_DIM:
+            raise ValueError(f"targets: last dimension must be {ACTION_DIM}, got {y.shape}")
         if self.mode == "droid_scale":
             y[..., :GRIPPER] /= np.asarray(self.scale)
         else:

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from fourdvla.observation import ACTION_DIM
+
 PAPER_IMAGE_SIZE = (252, 448)  # (height, width): "RGB-D frames are resized to 448 x 252"
 
 
@@ -153,10 +155,12 @@ def select(trajectory: Trajectory, config: Preprocessing) -> Selection:
         kept = kept[moving]
     actions = len(kept) - 1
     if actions < 1:
-        return Selection(kept[:0], np.zeros((0, 7), np.float32), stationary, 0, "no motion")
+        return Selection(
+            kept[:0], np.zeros((0, ACTION_DIM), np.float32), stationary, 0, "no motion"
+        )
     if config.max_actions is not None and actions > config.max_actions:
         reason = f"more than {config.max_actions} actions"
-        return Selection(kept[:0], np.zeros((0, 7), np.float32), stationary, 0, reason)
+        return Selection(kept[:0], np.zeros((0, ACTION_DIM), np.float32), stationary, 0, reason)
     states = kept
     if config.downsample_to is not None:
         states = kept[uniform_indices(len(kept), config.downsample_to + 1)]

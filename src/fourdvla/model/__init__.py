@@ -1,11 +1,12 @@
 """The 4D-VLA model: configuration, processor and network."""
 
-from fourdvla.model.configuration import BACKBONES, FourDVLAConfig
+from fourdvla.model.configuration import BACKBONES, DataNeeds, FourDVLAConfig
 from fourdvla.model.modeling import FourDVLA, FourDVLAOutput, action_loss
 from fourdvla.model.processor import FourDVLAInputs, FourDVLAProcessor, Sample, ViewInputs, collate
 
 __all__ = [
     "BACKBONES",
+    "DataNeeds",
     "FourDVLA",
     "FourDVLAConfig",
     "FourDVLAInputs",

@@ -36,6 +36,7 @@ from fourdvla.model.configuration import FourDVLAConfig
 from fourdvla.model.processor import FourDVLAInputs, FourDVLAProcessor
 from fourdvla.model.tokenizer import build_offline_tokenizer
 from fourdvla.normalize import ActionNormalizer
+from fourdvla.observation import ACTION_DIM
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -162,7 +163,7 @@ class FourDVLA(nn.Module):
         self.action_head = nn.Sequential(
             nn.Linear(text_dim, config.head_hidden),
             nn.GELU(),
-            nn.Linear(config.head_hidden, config.chunk * 7),
+            nn.Linear(config.head_hidden, config.chunk * ACTION_DIM),
         )
         dtype = next(vlm.parameters()).dtype
         for module in (self.spatial_embedding, self.temporal_encoding, self.action_head):
@@ -410,7 +411,7 @@ class FourDVLA(nn.Module):
         hidden = self.vlm.language_model(
             inputs_embeds=embeds, attention_mask=attention, position_ids=positions
         ).last_hidden_state[:, -1]
-        prediction = self.action_head(hidden).view(batch, cfg.chunk, 7)
+        prediction = self.action_head(hidden).view(batch, cfg.chunk, ACTION_DIM)
 
         if inputs.actions is None:
             return FourDVLAOutput(prediction=prediction)

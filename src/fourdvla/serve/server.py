@@ -29,6 +29,7 @@ import asyncio
 import hmac
 import logging
 import queue
+import signal
 import threading
 import time
 import traceback
@@ -40,7 +41,8 @@ from dataclasses import dataclass
 import numpy as np
 from fastapi import Request, WebSocket
 
-from fourdvla.policy import encode_pending
+from fourdvla.observation import ACTION_DIM
+from fourdvla.policy import FourDVLAPolicy, encode_pending, predict
 from fourdvla.serve import wire
 
 LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1"}
@@ -187,8 +189,6 @@ class Batcher:
 
     def _forward(self, batch) -> list:
         """Prepare each session's step (errors stay with their session), one forward, finish."""
-        from fourdvla.policy import predict
-
         tick = time.perf_counter()
         results: list = [None] * len(batch)
         samples, owners = [], []
@@ -238,7 +238,7 @@ def metadata(model) -> dict:
         "views": list(cfg.views),
         "action": "[dx, dy, dz, droll, dpitch, dyaw, gripper], robot base frame, "
         "gripper 0 open / 1 closed",
-        "action_shape": [7] if cfg.chunk == 1 else [cfg.chunk, 7],
+        "action_shape": [ACTION_DIM] if cfg.chunk == 1 else [cfg.chunk, ACTION_DIM],
         "current_size": list(cfg.current_size),
         "history_size": list(cfg.history_size),
         "window": cfg.window,
@@ -293,8 +293,6 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
     import json_numpy  # writes the replies; the bodies are read strictly (wire.from_json)
     from fastapi import FastAPI, WebSocketDisconnect
     from fastapi.responses import JSONResponse, PlainTextResponse, Response
-
-    from fourdvla.policy import FourDVLAPolicy
 
     app = FastAPI(title="fourdvla policy server")
     batcher = Batcher(model, config.max_batch, config.max_wait_ms, executor)
@@ -425,8 +423,6 @@ def serve(load_model: Callable[[], object], config: ServeConfig) -> None:
     The main thread loads the model and then runs every forward pass and history encode
     (``MainThreadExecutor``); the HTTP / websocket server runs its event loop on a second thread.
     """
-    import signal
-
     import uvicorn
 
     model = load_model()
