@@ -1,4 +1,5 @@
-"""RGB-only DROID readers: tiny LeRobotDataset v3 and RLDS datasets built in tmp_path.
+"""RGB-only DROID readers (``fourdvla.data.lerobot_v3``, ``fourdvla.data.rlds``): tiny
+LeRobotDataset v3 and RLDS datasets built in tmp_path.
 
 Every frame carries its index in its pixels: (R, G, B) = (10 + 4 * i, 60, camera constant), i the
 frame's index in its mp4 (LeRobot) or episode (RLDS), so the tests can tell which frame was read,
@@ -11,13 +12,9 @@ import sys
 import numpy as np
 import pytest
 
-from fourdvla.data.rgb_only import (
-    REPORT_FILE,
-    SkipEpisode,
-    convert_lerobot_v3,
-    convert_rlds,
-    decode_span,
-)
+from fourdvla.data.lerobot_v3 import convert_lerobot_v3, decode_span
+from fourdvla.data.rgb_only import REPORT_FILE, SkipEpisode
+from fourdvla.data.rlds import convert_rlds
 from fourdvla.data.store import EpisodeStore
 from fourdvla.data.trajectory import Preprocessing, Trajectory, select
 
@@ -234,6 +231,7 @@ def test_lerobot_v3_converts_spans_of_shared_videos_and_skips_bad_episodes(tmp_p
         assert meta["source"] == "lerobot v3" and meta["episode_index"] == ep
         assert meta["calibration"] == "none" and meta["depth"] == "missing"
         assert meta["robot"] == "franka_panda" and meta["control_hz"] == FPS
+        assert meta["action_rotation"] == "euler_xyz"
         assert meta["stationary_removed"] == selection.stationary_removed
         assert meta["downsampled_away"] == selection.downsampled_away
 
@@ -370,6 +368,7 @@ def test_rlds_converts_tfrecord_shards(tmp_path):
             assert not cam["depth"].any()
         assert episode.metadata["source"] == "rlds"
         assert episode.metadata["depth"] == "missing"
+        assert episode.metadata["action_rotation"] == "euler_xyz"
         assert episode.metadata["stationary_removed"] == selection.stationary_removed
     assert expected_selection(*truth["b"], prep).stationary_removed == 3
     with store.open(name_a) as reader:

@@ -319,12 +319,12 @@ def _data_droid(args: argparse.Namespace) -> int:
 
 def _data_rgb_only(args: argparse.Namespace) -> int:
     """Convert an RGB-only release (LeRobotDataset v3 or RLDS) with depth missing."""
-    from fourdvla.data import rgb_only
+    from fourdvla.data import lerobot_v3, rlds
 
     if args.format == "lerobot":
-        report = rgb_only.convert_lerobot_v3(args.path, args.out, _preprocessing(args))
+        report = lerobot_v3.convert_lerobot_v3(args.path, args.out, _preprocessing(args))
     else:
-        report = rgb_only.convert_rlds(
+        report = rlds.convert_rlds(
             [args.path], args.out, _preprocessing(args), successes_only=not args.include_failures
         )
     print(
