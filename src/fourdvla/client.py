@@ -48,7 +48,7 @@ class PolicyClient:
         self._connect(retries, retry_wait)
 
     def _connect(self, retries: int, retry_wait: float) -> None:
-        from websockets.exceptions import InvalidStatus
+        from websockets.exceptions import InvalidStatus  # the client extra
         from websockets.sync.client import connect
 
         headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None

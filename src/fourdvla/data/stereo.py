@@ -80,7 +80,7 @@ def stereo_depth(
     brought back to full size (nearest neighbour, so missing pixels stay missing): a capped
     search would match near surfaces wrongly, not leave them out.
     """
-    import cv2
+    import cv2  # the droid extra
 
     left, right = np.asarray(left), np.asarray(right)
     if left.shape != right.shape:

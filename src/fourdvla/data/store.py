@@ -139,7 +139,7 @@ class EpisodeReader:
     """Random access into one stored episode (the file stays open; one reader per process)."""
 
     def __init__(self, path: str | Path):
-        import h5py
+        import h5py  # the sim, droid, rlds and train extras
 
         self.path = Path(path)
         try:
@@ -250,7 +250,7 @@ def write_episode(path: str | Path, episode: Episode) -> int:
 
 
 def _write_h5(path: Path, episode: Episode) -> None:
-    import h5py
+    import h5py  # the sim, droid, rlds and train extras
 
     with h5py.File(path, "w") as f:
         f.attrs["format"] = EPISODE_FORMAT

@@ -38,8 +38,10 @@ from collections.abc import Callable
 from concurrent.futures import Executor, Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
+import json_numpy  # writes the replies; the bodies are read strictly (wire.from_json)
 import numpy as np
-from fastapi import Request, WebSocket
+from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from fourdvla.observation import ACTION_DIM
 from fourdvla.policy import FourDVLAPolicy, encode_pending, predict
@@ -290,22 +292,11 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
     """The FastAPI application serving ``model``, run on ``executor`` (the thread that loaded it;
     see ``serve``). (FastAPI reads the endpoints' annotations, so ``Request`` and ``WebSocket``
     are imported at module level.)"""
-    import json_numpy  # writes the replies; the bodies are read strictly (wire.from_json)
-    from fastapi import FastAPI, WebSocketDisconnect
-    from fastapi.responses import JSONResponse, PlainTextResponse, Response
-
     app = FastAPI(title="fourdvla policy server")
     batcher = Batcher(model, config.max_batch, config.max_wait_ms, executor)
     info = metadata(model)
-    sessions: OrderedDict[str, FourDVLAPolicy] = OrderedDict()
-    lock = threading.Lock()
+    sessions = _HttpSessions(model, config.max_http_sessions)
     app.state.batcher = batcher
-
-    def authorised(headers) -> bool:
-        if not config.api_key:
-            return True
-        given = headers.get("authorization", "")
-        return hmac.compare_digest(given.encode(), f"Api-Key {config.api_key}".encode())
 
     @app.get("/healthz")
     async def healthz():
@@ -315,50 +306,16 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
 
     @app.websocket("/")
     async def websocket(ws: WebSocket):
-        if not authorised(ws.headers):
+        if not _authorised(config, ws.headers):
             await ws.close(code=1008, reason="missing or wrong API key")
             return
         await ws.accept()
-        policy = FourDVLAPolicy(model)
         await ws.send_bytes(wire.pack(info))
-        while True:
-            try:
-                message = await ws.receive()
-            except WebSocketDisconnect:
-                return
-            if message["type"] == "websocket.disconnect":
-                return
-            try:
-                data = message.get("bytes")
-                if data is None:
-                    raise wire.WireError("expected a binary msgpack message, got text")
-                observation = wire.unpack(data, config.max_message_bytes)
-                if isinstance(observation, dict) and observation.get("reset"):
-                    policy.reset()
-                    if "cameras" not in observation:
-                        await ws.send_bytes(wire.pack({"reset": True}))
-                        continue
-                check_sizes(observation, config.max_image_side)
-                if isinstance(observation, dict) and observation.get("observe"):
-                    timing = await batcher.observe(policy, observation)
-                    await ws.send_bytes(wire.pack({"observed": True, "server_timing": timing}))
-                    continue
-                actions, timing = await batcher.step(policy, observation)
-                await ws.send_bytes(wire.pack({"actions": actions, "server_timing": timing}))
-            except Exception as exc:  # noqa: BLE001 - errors go to this client; others carry on
-                text = f"{type(exc).__name__}: {exc}"
-                if not isinstance(exc, ValueError):
-                    text += "\n" + traceback.format_exc(limit=3)
-                try:
-                    await ws.send_text(text)
-                    await ws.close(code=1011 if not isinstance(exc, ValueError) else 1003)
-                except Exception:  # noqa: BLE001 - the client may be gone already
-                    pass
-                return
+        await _websocket_episode(ws, FourDVLAPolicy(model), batcher, config)
 
     @app.post("/act")
     async def act(request: Request):
-        if not authorised(request.headers):
+        if not _authorised(config, request.headers):
             return JSONResponse({"error": "missing or wrong API key"}, status_code=401)
         size = int(request.headers.get("content-length") or 0)
         if size > config.max_message_bytes:
@@ -366,38 +323,98 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
                 {"error": f"body of {size} bytes is over the limit"}, status_code=413
             )
         try:
-            body = await request.body()
-            if len(body) > config.max_message_bytes:
-                raise ValueError(f"body of {len(body)} bytes is over the limit")
-            payload = wire.from_json(body)
-            if not isinstance(payload, dict):
-                raise ValueError("body must be a JSON object")
-            session = str(payload.get("session_id", "default"))
-            with lock:
-                policy = sessions.pop(session, None) or FourDVLAPolicy(model)
-                sessions[session] = policy  # most recently used last
-                while len(sessions) > config.max_http_sessions:
-                    sessions.popitem(last=False)
-            if payload.get("reset"):
-                policy.reset()
-                if "cameras" not in payload and "image" not in payload:
-                    return JSONResponse({"reset": True})  # a reset on its own, as on websockets
-            observation = _from_http(payload, model.config.views)
-            check_sizes(observation, config.max_image_side)
-            if payload.get("observe"):
-                reply = {
-                    "observed": True,
-                    "server_timing": await batcher.observe(policy, observation),
-                }
-            else:
-                actions, timing = await batcher.step(policy, observation)
-                reply = {"actions": actions, "server_timing": timing}
+            return await _act(await request.body(), sessions, batcher, config)
         except Exception as exc:  # noqa: BLE001 - a bad request is answered, never fatal
             status = 400 if isinstance(exc, ValueError) else 500
             return JSONResponse({"error": f"{type(exc).__name__}: {exc}"}, status_code=status)
-        return Response(json_numpy.dumps(reply), media_type="application/json")
 
     return app
+
+
+def _authorised(config: ServeConfig, headers) -> bool:
+    if not config.api_key:
+        return True
+    given = headers.get("authorization", "")
+    return hmac.compare_digest(given.encode(), f"Api-Key {config.api_key}".encode())
+
+
+async def _websocket_episode(ws: WebSocket, policy, batcher: Batcher, config: ServeConfig):
+    """Answer one websocket connection's messages until it closes or sends something wrong."""
+    while True:
+        try:
+            message = await ws.receive()
+        except WebSocketDisconnect:
+            return
+        if message["type"] == "websocket.disconnect":
+            return
+        try:
+            data = message.get("bytes")
+            if data is None:
+                raise wire.WireError("expected a binary msgpack message, got text")
+            observation = wire.unpack(data, config.max_message_bytes)
+            if isinstance(observation, dict) and observation.get("reset"):
+                policy.reset()
+                if "cameras" not in observation:
+                    await ws.send_bytes(wire.pack({"reset": True}))
+                    continue
+            check_sizes(observation, config.max_image_side)
+            if isinstance(observation, dict) and observation.get("observe"):
+                timing = await batcher.observe(policy, observation)
+                await ws.send_bytes(wire.pack({"observed": True, "server_timing": timing}))
+                continue
+            actions, timing = await batcher.step(policy, observation)
+            await ws.send_bytes(wire.pack({"actions": actions, "server_timing": timing}))
+        except Exception as exc:  # noqa: BLE001 - errors go to this client; others carry on
+            text = f"{type(exc).__name__}: {exc}"
+            if not isinstance(exc, ValueError):
+                text += "\n" + traceback.format_exc(limit=3)
+            try:
+                await ws.send_text(text)
+                await ws.close(code=1011 if not isinstance(exc, ValueError) else 1003)
+            except Exception:  # noqa: BLE001 - the client may be gone already
+                pass
+            return
+
+
+class _HttpSessions:
+    """The policies of HTTP session ids; past ``limit`` the least recently used is dropped."""
+
+    def __init__(self, model, limit: int):
+        self.model, self.limit = model, limit
+        self._policies: OrderedDict[str, FourDVLAPolicy] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, session: str) -> FourDVLAPolicy:
+        with self._lock:
+            policy = self._policies.pop(session, None) or FourDVLAPolicy(self.model)
+            self._policies[session] = policy  # most recently used last
+            while len(self._policies) > self.limit:
+                self._policies.popitem(last=False)
+        return policy
+
+
+async def _act(
+    body: bytes, sessions: _HttpSessions, batcher: Batcher, config: ServeConfig
+) -> Response:
+    """The reply to one POST /act body; ValueError for a bad request."""
+    if len(body) > config.max_message_bytes:
+        raise ValueError(f"body of {len(body)} bytes is over the limit")
+    payload = wire.from_json(body)
+    if not isinstance(payload, dict):
+        raise ValueError("body must be a JSON object")
+    policy = sessions.get(str(payload.get("session_id", "default")))
+    if payload.get("reset"):
+        policy.reset()
+        if "cameras" not in payload and "image" not in payload:
+            return JSONResponse({"reset": True})  # a reset on its own, as on websockets
+    observation = _from_http(payload, sessions.model.config.views)
+    check_sizes(observation, config.max_image_side)
+    if payload.get("observe"):
+        reply = {"observed": True, "server_timing": await batcher.observe(policy, observation)}
+    else:
+        actions, timing = await batcher.step(policy, observation)
+        reply = {"actions": actions, "server_timing": timing}
+    return Response(json_numpy.dumps(reply), media_type="application/json")
 
 
 def _from_http(payload: dict, views) -> dict:
@@ -423,7 +440,7 @@ def serve(load_model: Callable[[], object], config: ServeConfig) -> None:
     The main thread loads the model and then runs every forward pass and history encode
     (``MainThreadExecutor``); the HTTP / websocket server runs its event loop on a second thread.
     """
-    import uvicorn
+    import uvicorn  # the serve extra; only running a server needs it
 
     model = load_model()
     executor = MainThreadExecutor()
