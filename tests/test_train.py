@@ -266,4 +266,6 @@ def test_a_checkpoint_that_lost_backbone_weights_is_refused(store, tmp_path):
     del state["vlm.multi_modal_projector.linear_1.weight"]
     save_file(state, run / "model" / "model.safetensors")
     with pytest.raises(ValueError, match="weights do not match the config"):
-        build_model(get_recipe("demo-cpu").override([f"init_from={run / 'model'}", "model.chunk=2"]))
+        build_model(
+            get_recipe("demo-cpu").override([f"init_from={run / 'model'}", "model.chunk=2"])
+        )
