@@ -269,3 +269,29 @@ def test_a_checkpoint_that_lost_backbone_weights_is_refused(store, tmp_path):
         build_model(
             get_recipe("demo-cpu").override([f"init_from={run / 'model'}", "model.chunk=2"])
         )
+
+
+def test_a_recipe_trains_on_a_view_pool_under_chaos(tmp_path):
+    store = EpisodeStore(tmp_path / "views", create=True)
+    for i in range(2):
+        episode = make_episode(steps=12, seed=i, views=("agentview", "wrist"))
+        episode.metadata["action_rotation"] = "rotvec"
+        store.write(f"ep{i}", episode)
+    recipe = get_recipe("demo-cpu").override(
+        [
+            *FAST,
+            "max_steps=2",
+            "model.views=rig",
+            "view_pool=agentview,wrist",
+            "chaos_rotation_deg=90",
+            "chaos_translation_m=0.5",
+        ]
+    )
+    assert recipe.chaos().rotation_deg == 90 and recipe.chaos().seed == recipe.seed
+    summary = train(recipe, store.root, tmp_path / "run", progress=False)
+    assert summary["samples"] == 2 * 2 * 12  # two sources per episode
+    stats = json.loads((tmp_path / "run" / "model" / "action_stats.json").read_text())
+    raw = np.concatenate([store.open(n).actions for n in ("ep0", "ep1")])
+    assert not np.allclose(stats["stats"]["q01"][:3], np.quantile(raw, 0.01, axis=0)[:3])
+    with pytest.raises(ValueError, match="chaos_rotation_deg"):
+        recipe.override(["chaos_rotation_deg=200"])

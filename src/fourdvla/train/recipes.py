@@ -12,6 +12,7 @@ import dataclasses
 import json
 from dataclasses import dataclass, field, fields
 
+from fourdvla.data.chaos import FrameChaos
 from fourdvla.model.configuration import FourDVLAConfig
 
 
@@ -36,6 +37,12 @@ class Recipe:
         epochs / max_steps: length; max_steps, when set, wins.
         precision: "bf16" (autocast where the hardware has it) or "no".
         augment: the random-crop augmentation.
+        view_pool: cameras any of which feeds the model's primary view in training (each one an
+            episode has is a source of samples; MV-Bench's six training views); () = the
+            primary view's own camera.
+        chaos_rotation_deg / chaos_translation_m: coordinate-system chaos (the appendix): each
+            (episode, camera) source gets a robot frame turned about z by up to this many degrees
+            and moved by up to this many metres per axis (``fourdvla.data.chaos``); 0 = none.
         num_workers: DataLoader worker processes per training process.
         checkpoint_every / log_every: in optimizer steps.
         max_grad_norm: gradient clipping.
@@ -56,6 +63,9 @@ class Recipe:
     max_steps: int = 0
     precision: str = "bf16"
     augment: bool = True
+    view_pool: tuple[str, ...] = ()
+    chaos_rotation_deg: float = 0.0
+    chaos_translation_m: float = 0.0
     num_workers: int = 4
     checkpoint_every: int = 1000
     log_every: int = 10
@@ -84,6 +94,8 @@ class Recipe:
             raise ValueError(f"warmup_ratio: must be in [0, 1), got {self.warmup_ratio}")
         if self.precision not in ("bf16", "no"):
             raise ValueError(f"precision: {self.precision!r} is not 'bf16' or 'no'")
+        if not 0 <= self.chaos_rotation_deg <= 180 or self.chaos_translation_m < 0:
+            raise ValueError("chaos_rotation_deg must be in [0, 180], chaos_translation_m >= 0")
         if self.normalization not in ("bounds_q99", "droid_scale"):
             raise ValueError(f"normalization: unknown {self.normalization!r}")
         known = {f.name for f in fields(FourDVLAConfig)} - {"internvl", "backbone"}
@@ -114,6 +126,12 @@ class Recipe:
 
     def model_config(self) -> FourDVLAConfig:
         return FourDVLAConfig.from_preset(self.preset, **self.model)
+
+    def chaos(self) -> FrameChaos | None:
+        """The recipe's coordinate-system chaos, seeded by the recipe (None without)."""
+        if not (self.chaos_rotation_deg or self.chaos_translation_m):
+            return None
+        return FrameChaos(self.chaos_rotation_deg, self.chaos_translation_m, self.seed)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

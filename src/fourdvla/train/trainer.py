@@ -124,6 +124,8 @@ def _accelerator(recipe: Recipe, out: Path, wandb: bool):
 def _loader(recipe: Recipe, data, model: FourDVLA, accelerator, micro_batch: int):
     """(dataset, loader, streaming) for an episode store or a sharded conversion."""
     if is_sharded(data):
+        if recipe.view_pool or recipe.chaos() is not None:
+            raise ValueError("view_pool and chaos: read from an episode store, not shards")
         # A sharded conversion (DROID): each process streams its own shards, so the loader is
         # per process and is not handed to accelerate (which would read and split one stream).
         dataset = ShardStream(
@@ -147,6 +149,8 @@ def _loader(recipe: Recipe, data, model: FourDVLA, accelerator, micro_batch: int
         normalization=recipe.normalization,
         augment=recipe.augment,
         seed=recipe.seed,
+        view_pool=recipe.view_pool or None,
+        chaos=recipe.chaos(),
     )
     check_dataset(dataset, model)
     loader = torch.utils.data.DataLoader(
