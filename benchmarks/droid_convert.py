@@ -1,7 +1,7 @@
 """DROID raw conversion: stereo depth error against the renderer's truth, and episodes per minute
 with 1 and 2 worker processes, side by side in one run.
 
-Episodes in DROID's raw layout are rendered once in LIBERO (``fourdvla.sim.droid_layout``: two
+Episodes in DROID's raw layout are rendered once in LIBERO (``fourdvla.synthetic_droid``: two
 exterior ZED 2-style pairs and a wrist ZED mini-style pair at 448 x 252 per eye, the paper's
 frame size, libero_spatial tasks 0-3, init states 0-1), then converted twice with the default
 settings (the paper's preprocessing, SGBM depth, improved calibration files), one episode per
@@ -25,7 +25,7 @@ CAMERAS = {"exterior_1": "21000001", "exterior_2": "21000002", "wrist": "1300000
 
 
 def render(raw: Path, episodes: int, steps: int) -> list[Path]:
-    from fourdvla.sim.droid_layout import DroidLayoutEpisode, DroidLayoutWriter
+    from fourdvla.synthetic_droid import DroidLayoutEpisode, DroidLayoutWriter
 
     folders = []
     for task in range(4):
@@ -50,7 +50,7 @@ def depth_errors(folders: list[Path]) -> dict:
 
     from fourdvla.data.droid import DroidConversion
     from fourdvla.data.stereo import stereo_depth
-    from fourdvla.sim.droid_layout import EXTERIOR_BASELINE, WRIST_BASELINE
+    from fourdvla.synthetic_droid import EXTERIOR_BASELINE, WRIST_BASELINE
 
     config = DroidConversion()
     result = {}

@@ -17,12 +17,12 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
+from fourdvla.sim import LiberoEnv
+from fourdvla.sim.expert import expert_for_task
+
 
 def run_task(args: tuple) -> dict:
     suite, task, states, seed = args
-    from fourdvla.sim import LiberoEnv
-    from fourdvla.sim.expert import expert_for_task
-
     env = LiberoEnv(suite, task, cameras=(), hard_reset=False)
     episodes = []
     for k in states:

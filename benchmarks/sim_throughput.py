@@ -18,15 +18,15 @@ import multiprocessing as mp
 import time
 from pathlib import Path
 
+import numpy as np
+
+from fourdvla.sim import LiberoEnv
+from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG
+
 CAMERAS = ("agentview", "robot0_eye_in_hand", "mv_090")
 
 
 def worker(cameras: int, size: int, steps: int, barrier, results) -> None:
-    import numpy as np
-
-    from fourdvla.sim import LiberoEnv
-    from fourdvla.sim.rig import LIBERO_TABLETOP_RIG
-
     names = CAMERAS[:cameras]
     extra = LIBERO_TABLETOP_RIG.cameras([90]) if "mv_090" in names else []
     env = LiberoEnv(

@@ -16,7 +16,7 @@ from fourdvla.data.stereo import StereoMatcher, depth_error, stereo_depth
 from fourdvla.data.store import EpisodeStore
 from fourdvla.data.trajectory import Preprocessing
 from fourdvla.geometry import resize_depth
-from fourdvla.sim.droid_layout import DroidLayoutEpisode, DroidLayoutWriter, write_video
+from fourdvla.synthetic_droid import DroidLayoutEpisode, DroidLayoutWriter, write_video
 
 SIZE = (126, 224)  # per eye, (height, width)
 CONFIG = DroidConversion(preprocessing=Preprocessing(image_size=(84, 140)))
@@ -152,7 +152,7 @@ def test_the_other_calibration_forms(release, tmp_path):
     # intrinsics.json: each found, used and named.
     from scipy.spatial.transform import Rotation
 
-    from fourdvla.sim.droid_layout import EXTERIOR_BASELINE, pose6
+    from fourdvla.synthetic_droid import EXTERIOR_BASELINE, pose6
 
     root, folders = release
     folder = tmp_path / "raw" / "SIM" / "success" / "2026-12-12" / "ep1"

@@ -11,7 +11,8 @@ from helpers import randomise_spatial_embedding, small_model
 
 from fourdvla.cli import main
 from fourdvla.eval import evaluate_libero, evaluate_mvbench
-from fourdvla.eval.libero import EvalJob, EvalSettings, run_jobs
+from fourdvla.eval.rollout import EvalJob
+from fourdvla.eval.runner import EvalSettings, run_jobs
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +121,11 @@ def test_an_evaluation_whose_workers_fail_is_incomplete(checkpoint, tmp_path, ca
     overall = json.loads((out / "eval_info.json").read_text())["overall"]
     assert not overall["complete"] and overall["n_missing"] == 2 and overall["n_episodes"] == 0
     assert overall["missing"][0].startswith("libero_spatial/0/0/0/")
-    assert "could not start (2 episodes)" in overall["worker_errors"][0]
+    # The checkpoint cannot load: both episodes fail to start, for one reason.
+    assert overall["worker_errors"] == [
+        "SafetensorError: Error while deserializing header: header too large "
+        "(2 episodes did not run)"
+    ]
     assert not (out / "episodes.jsonl").read_text()  # nothing stored: a re-run runs them
 
 

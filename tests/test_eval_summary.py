@@ -5,7 +5,7 @@ import itertools
 
 import numpy as np
 
-from fourdvla.eval.libero import summarise
+from fourdvla.eval.report import summarise
 
 
 def test_summary_rates_and_seed_statistics():

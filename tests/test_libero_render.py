@@ -17,7 +17,7 @@ h5py = pytest.importorskip("h5py")
 from fourdvla.data.libero import convert, noop_mask
 from fourdvla.data.store import EpisodeStore
 from fourdvla.sim import LiberoEnv
-from fourdvla.sim.rig import LIBERO_TABLETOP_RIG
+from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG
 
 
 def write_libero_file(path, suite, task, demos):

@@ -7,8 +7,9 @@ import pytest
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
 from fourdvla.cli import build_parser, record_jobs, record_summary
+from fourdvla.data.libero import RecordJob, record, record_all
 from fourdvla.data.store import EpisodeStore
-from fourdvla.sim.record import RecordJob, record, record_all
+from fourdvla.jobs import row
 
 
 def test_keep_failed_reaches_every_job(tmp_path):
@@ -19,11 +20,11 @@ def test_keep_failed_reaches_every_job(tmp_path):
 
 
 def test_dropped_expert_failures_are_not_counted_as_recorded():
-    results = [  # what record() returns for a kept, a dropped, a present and a crashed episode
-        {"name": "a", "skipped": False, "success": True, "steps": 90},
-        {"name": "b", "skipped": False, "success": False, "dropped": True, "steps": 220},
-        {"name": "c", "skipped": True},
-        {"name": "d", "error": "RuntimeError: boom"},
+    results = [  # what record_all returns for a kept, a dropped, a present and a crashed episode
+        row("written", name="a", success=True, steps=90),
+        row("skipped", "the expert's rollout failed the task", name="b", success=False, steps=220),
+        row("present", name="c"),
+        row("failed", "RuntimeError: boom", name="d"),
     ]
     assert record_summary(results) == (
         "recorded 1 episodes (1 successful), dropped 1 failed expert rollouts, "
@@ -40,6 +41,6 @@ def test_one_worker_writes_each_job_into_its_own_store(tmp_path):
     ]
     record(jobs[0])  # a non-empty first store: the one a worker kept for every later job
     results = record_all(jobs, workers=1, progress=False)
-    assert results[0]["skipped"] and results[1]["steps"] == 3, results
+    assert [r["status"] for r in results] == ["present", "written"] and results[1]["steps"] == 3
     assert EpisodeStore(tmp_path / "a").names() == ["libero_spatial_task00_init00"]
     assert EpisodeStore(tmp_path / "b").names() == ["libero_spatial_task00_init01"]

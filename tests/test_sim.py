@@ -10,10 +10,14 @@ import pytest
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 h5py = pytest.importorskip("h5py")
 
+from fourdvla.data.libero import RecordJob, record
+from fourdvla.data.store import EpisodeStore
 from fourdvla.geometry import backproject, project
 from fourdvla.observation import validate_observation
 from fourdvla.sim import LiberoEnv
-from fourdvla.sim.rig import LIBERO_TABLETOP_RIG, TEST_AZIMUTHS, workspace_visibility
+from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG, TEST_AZIMUTHS
+from fourdvla.sim.expert import expert_for_task
+from fourdvla.sim.rig import workspace_visibility
 
 RIG = LIBERO_TABLETOP_RIG.cameras([0, *TEST_AZIMUTHS])
 CAMERAS = ("agentview", "robot0_eye_in_hand", *(spec.name for spec in RIG))
@@ -201,9 +205,6 @@ def test_hard_reset_keeps_added_cameras():
 
 
 def test_record_replays_actions_into_the_episode_store(tmp_path):
-    from fourdvla.data.store import EpisodeStore
-    from fourdvla.sim.record import RecordJob, record
-
     actions = np.zeros((6, 7), dtype=np.float32)
     actions[:, 0] = 0.5
     actions[3:, 6] = 1.0
@@ -219,13 +220,20 @@ def test_record_replays_actions_into_the_episode_store(tmp_path):
         actions=actions,
     )
     summary = record(job)
-    assert not summary["skipped"] and summary["steps"] == 6
+    assert summary == {
+        "status": "written",
+        "reason": None,
+        "name": job.name,
+        "success": False,
+        "steps": 6,
+    }
     store = EpisodeStore(tmp_path)
     assert store.names() == ["libero_spatial_task00_init04"]
     assert not list(tmp_path.rglob("*.partial"))
     with store.open(job.name) as episode:
         assert episode.instruction.startswith("pick up the black bowl")
         assert episode.metadata["init_state"] == 4 and episode.metadata["source"] == "replay"
+        assert episode.metadata["action_rotation"] == "rotvec"  # OSC_POSE's axis-angle deltas
         np.testing.assert_array_equal(episode.actions, actions)
         np.testing.assert_allclose(episode.timestamps, np.arange(6) / 20)
         assert episode.cameras == ["agentview", "mv_045"]
@@ -252,13 +260,11 @@ def test_record_replays_actions_into_the_episode_store(tmp_path):
         env.camera("agentview")["cam_to_base"], agentview["cam_to_base"], atol=1e-6
     )
     env.close()
-    assert record(job)["skipped"]  # a re-run skips what is done
+    assert record(job)["status"] == "present"  # a re-run skips what is done
 
 
 def run_expert(suite: str, task: int, init_state: int) -> tuple[bool, int]:
     """One whole expert episode under the evaluation protocol, physics only."""
-    from fourdvla.sim.expert import expert_for_task
-
     env = LiberoEnv(suite, task, cameras=(), hard_reset=False)
     try:
         env.reset(init_state, seed=0, render=False)

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 DTYPES = {"float32": "float32", "bfloat16": "bfloat16"}
@@ -86,7 +87,7 @@ def parse_indices(text: str) -> list[int]:
 
 
 def _rig_azimuths(text: str) -> tuple[int, ...]:
-    from fourdvla.sim.rig import TEST_AZIMUTHS, TRAIN_AZIMUTHS
+    from fourdvla.sim.cameras import TEST_AZIMUTHS, TRAIN_AZIMUTHS
 
     named = {
         "none": (),
@@ -100,7 +101,8 @@ def _rig_azimuths(text: str) -> tuple[int, ...]:
 def _sim_rig(args: argparse.Namespace) -> int:
     """Render every MV-Bench view with the robot base axes into one picture."""
     from fourdvla.sim import LiberoEnv
-    from fourdvla.sim.rig import LIBERO_TABLETOP_RIG, TEST_AZIMUTHS, contact_sheet
+    from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG, TEST_AZIMUTHS
+    from fourdvla.sim.rig import contact_sheet
 
     specs = LIBERO_TABLETOP_RIG.cameras()
     env = LiberoEnv(
@@ -141,22 +143,20 @@ def _sim_rig(args: argparse.Namespace) -> int:
 
 
 def record_summary(results: list[dict]) -> str:
-    """One line for ``record_all``'s results; failed expert rollouts are dropped, not recorded."""
-    dropped = sum(bool(r.get("dropped")) for r in results)
-    recorded = [r for r in results if "success" in r and not r.get("dropped")]
-    skipped = sum(bool(r.get("skipped")) for r in results)
-    errors = sum("error" in r for r in results)
-    successes = sum(r["success"] for r in recorded)
+    """One line for ``record_all``'s rows; failed expert rollouts are dropped, not recorded."""
+    count = Counter(r["status"] for r in results)
+    successes = sum(r["success"] for r in results if r["status"] == "written")
     return (
-        f"recorded {len(recorded)} episodes ({successes} successful), dropped {dropped} failed "
-        f"expert rollouts, skipped {skipped} already present, {errors} failed"
+        f"recorded {count['written']} episodes ({successes} successful), dropped "
+        f"{count['skipped']} failed expert rollouts, skipped {count['present']} already present, "
+        f"{count['failed']} failed"
     )
 
 
 def record_jobs(args: argparse.Namespace) -> list:
     """The ``RecordJob`` of every episode ``sim record``'s arguments ask for."""
+    from fourdvla.data.libero import RecordJob
     from fourdvla.data.store import EpisodeStore
-    from fourdvla.sim.record import RecordJob
 
     cameras = tuple(c for c in args.cameras.split(",") if c)
     replay = EpisodeStore(args.replay) if args.replay else None
@@ -186,13 +186,13 @@ def record_jobs(args: argparse.Namespace) -> list:
 
 def _sim_record(args: argparse.Namespace) -> int:
     """Record scripted-expert (or replayed) episodes with calibrated RGB-D."""
-    from fourdvla.sim.record import record_all
+    from fourdvla.data.libero import record_all
 
     results = record_all(record_jobs(args), workers=args.workers)
     print(record_summary(results))
-    errors = [r for r in results if "error" in r]
+    errors = [r for r in results if r["status"] == "failed"]
     for r in errors:
-        print(f"  {r['name']}: {r['error']}")
+        print(f"  {r['name']}: {r['reason']}")
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "record_report.json").write_text(json.dumps(results, indent=2))
     return 1 if errors else 0
@@ -366,7 +366,7 @@ def _train(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     """Closed-loop evaluation of a checkpoint in LIBERO or MV-Bench."""
     from fourdvla.eval import evaluate_libero, evaluate_mvbench
-    from fourdvla.eval.libero import azimuth_table
+    from fourdvla.eval.report import azimuth_table
 
     common = {
         "init_states": parse_indices(args.init_states),

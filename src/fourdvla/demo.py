@@ -21,6 +21,13 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from fourdvla.data.libero import RecordJob, record_all
+from fourdvla.data.store import EpisodeStore
+from fourdvla.eval import evaluate_libero
+from fourdvla.policy import check_execute
+from fourdvla.train import get_recipe, train
+from fourdvla.train.trainer import latest_checkpoint
+
 
 @dataclass(frozen=True)
 class DemoSettings:
@@ -50,7 +57,7 @@ class DemoSettings:
 
 
 def loss_plot(metrics: Path, path: Path) -> None:
-    import matplotlib
+    import matplotlib  # the sim and train extras
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -86,8 +93,6 @@ def _check_recipe(run: Path, recipe) -> None:
 
 def _check_recordings(store: Path, size: int) -> None:
     """Refuse recordings of another image size: the record stage would keep them by name."""
-    from fourdvla.data.store import EpisodeStore
-
     if not (store / "store.json").exists():
         return
     sizes = {tuple(s) for e in EpisodeStore(store).index.values() for s in e["cameras"].values()}
@@ -99,16 +104,9 @@ def _check_recordings(store: Path, size: int) -> None:
 
 
 def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
-    from fourdvla.eval import evaluate_libero
-    from fourdvla.sim.record import RecordJob, record_all
-    from fourdvla.train import get_recipe, train
-    from fourdvla.train.trainer import latest_checkpoint
-
     overrides = [*settings.train_overrides, f"model.spatial={str(settings.spatial).lower()}"]
     recipe = get_recipe("demo-cpu").override(overrides)
-    chunk = recipe.model_config().chunk
-    if not 1 <= settings.execute <= chunk:  # before any recording or training
-        raise ValueError(f"execute: {settings.execute} must be in 1..{chunk} (the model's chunk)")
+    check_execute(settings.execute, recipe.model_config().chunk)  # before recording or training
     out = Path(settings.out)
     run = out / ("run" if settings.spatial else "run_no_spatial")
     _check_recipe(run, recipe)  # before recording: a refused run should cost nothing
@@ -133,7 +131,7 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
         for i in settings.train_states
     ]
     recorded = record_all(jobs, workers=settings.workers, progress=progress)
-    failed = [r for r in recorded if "error" in r]
+    failed = [r for r in recorded if r["status"] == "failed"]
     if failed:
         raise RuntimeError(f"recording failed: {failed[0]}")
     timings["record_s"] = time.perf_counter() - tick

@@ -42,7 +42,8 @@ class FourDVLAPolicy:
     ``step`` returns a (7,) float32 action [dx, dy, dz, droll, dpitch, dyaw, gripper] in the
     robot base frame and the units of the model's action statistics (gripper 0 open / 1 closed),
     or (chunk, 7) when the model predicts a chunk. Without statistics the translation and rotation
-    stay in normalised units.
+    stay in normalised units. ``act`` returns one (7,) action per observation, executing chunks
+    open loop.
     """
 
     def __init__(
@@ -50,6 +51,7 @@ class FourDVLAPolicy:
         model: FourDVLA,
         cache_history: bool = True,
         phi: Callable[[np.ndarray], np.ndarray] | None = None,
+        execute: int = 1,
     ):
         """Args:
         model: the network (its processor carries the tokenizer and action statistics).
@@ -57,20 +59,37 @@ class FourDVLAPolicy:
         phi: optional feature extractor for memory bank sampling, (H, W, 3) uint8 primary-view
             image -> 1-D features, instead of the thumbnail phi that training samples with (for
             sampling studies: the model then sees other history frames than in training).
+        execute: actions of each predicted chunk ``act`` executes before it predicts again
+            (1..chunk; 1 re-plans every step).
         """
         self.model = model.eval()
         self.config = model.config
         self.processor = model.processor
         self.cache_history = cache_history
         self.phi = phi
+        self.execute = check_execute(execute, self.config.chunk)
         self.last_offsets: list[int] = []
         self.reset()
 
     def reset(self) -> None:
-        """Start a new episode: forget all frames."""
+        """Start a new episode: forget all frames and the actions still queued."""
         self._frames: deque[_Frame] = deque(maxlen=self.config.window)
         self._timestep = 0
+        self._queue: deque[np.ndarray] = deque()
         self.last_offsets = []
+
+    @torch.no_grad()
+    def act(self, observation: dict) -> np.ndarray:
+        """One observation -> the (7,) action to execute now, as ACT's action queue and openpi's
+        action-chunk broker do: a prediction every ``execute`` steps queues the first ``execute``
+        actions of its chunk; in between, the observation only enters the window (``observe``),
+        so the history stays the one training saw."""
+        if self._queue:
+            self.observe(observation)
+        else:
+            actions = self.step(observation)
+            self._queue.extend(actions[: self.execute] if actions.ndim == 2 else [actions])
+        return self._queue.popleft()
 
     def _new_frame(self, camera: dict) -> _Frame:
         history = None
@@ -139,6 +158,13 @@ class FourDVLAPolicy:
         if self.processor.normalizer is not None:
             actions = self.processor.normalizer.unnormalize(actions)
         return actions[0] if self.config.chunk == 1 else actions
+
+
+def check_execute(execute: int, chunk: int) -> int:
+    """``execute`` if it is in 1..``chunk`` (a model's chunk length), else ValueError."""
+    if not 1 <= execute <= chunk:
+        raise ValueError(f"execute: {execute} must be in 1..{chunk} (the model's chunk)")
+    return execute
 
 
 @torch.no_grad()

@@ -1,4 +1,11 @@
-"""LIBERO demonstrations with depth: re-render the original HDF5 demo files in the simulator.
+"""LIBERO episodes into the episode store: recorded from the scripted expert (or replayed
+actions), or re-rendered from LIBERO's demo files, through one episode builder.
+
+Recorded episodes are named ``<suite>_task<kk>_init<ss>``; re-rendered demos
+``<file stem>_demo_<i>``. Every episode keeps the simulator states and the compiled scene
+(``model_xml``) as extras, so any frame can be rendered again exactly. Writes are atomic and a
+re-run skips the episodes already in the store; both run over worker processes
+(``fourdvla.jobs``), each keeping one simulator while the task and cameras stay the same.
 
 LIBERO's demo files (robomimic layout) hold, per demo ``data/demo_<i>``: ``actions`` (T, 7) in
 the controller's convention (gripper -1 open / +1 close), ``states`` (T, S) simulator states,
@@ -7,9 +14,10 @@ the controller's convention (gripper -1 open / +1 close), ``states`` (T, S) simu
 calibration, so each demo's states are set in the simulator, in the demo's own scene, and the
 requested cameras are rendered with metric depth, K and cam_to_base.
 
-Dropped, as OpenVLA's regenerated LIBERO data does: no-op actions (norm of the six deltas below
-1e-4 with the gripper command unchanged) with their frames, and demos whose replay fails the task
-(the task's success check on the demo's last state). ``convert`` reports how many of each.
+Dropped from demos, as OpenVLA's regenerated LIBERO data does: no-op actions (norm of the six
+deltas below 1e-4 with the gripper command unchanged) with their frames, and demos whose replay
+fails the task (the task's success check on the demo's last state). ``convert`` reports how many
+of each.
 """
 
 from __future__ import annotations
@@ -17,13 +25,148 @@ from __future__ import annotations
 import json
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from fourdvla.data.store import Episode, EpisodeStore
+from fourdvla.jobs import Resources, row, run
+from fourdvla.sim.cameras import DEFAULT_CAMERAS
+from fourdvla.sim.env import CONTROL_HZ, find_task, rig_env
+from fourdvla.sim.rollout import render_states, rollout
+
 NOOP_THRESHOLD = 1e-4
-CONTROL_HZ = 20
+
+
+def libero_episode(env, states, actions, steps, success: bool, **metadata) -> Episode:
+    """The episode of ``states`` (T, S), each rendered with ``env``'s cameras, and the project
+    ``actions`` (T, 7) taken from them. ``steps`` (T,): each state's control step from the
+    episode's start (timestamps are steps / CONTROL_HZ seconds). ``metadata`` adds to the facts
+    every LIBERO episode records."""
+    frames, proprio = render_states(env, states)
+    return Episode(
+        instruction=env.instruction,
+        actions=np.asarray(actions, dtype=np.float32),
+        cameras=frames,
+        timestamps=np.asarray(steps) / CONTROL_HZ,
+        proprio=proprio,
+        metadata={
+            "simulator": "LIBERO (robosuite 1.4, MuJoCo)",
+            "robot": "franka_panda",
+            "suite": env.suite,
+            "task": env.task_index,
+            "success": bool(success),
+            "control_hz": CONTROL_HZ,
+            "action_units": "LIBERO OSC_POSE controller units",
+            "action_rotation": "rotvec",  # OSC_POSE's rotation delta is an axis-angle vector
+            "image_orientation": "vertical flip of MuJoCo's render (geometrically correct)",
+            **metadata,
+        },
+        extras={"states": np.asarray(states), "model_xml": np.bytes_(env.model_xml())},
+    )
+
+
+def _simulator(resources: Resources, suite, task, cameras, rig, height, width):
+    """The worker's simulator for these cameras, kept while they stay the same. It resets in
+    place (``hard_reset=False``): recording and re-rendering set every state themselves."""
+    key = (suite, task, tuple(cameras), tuple(rig), height, width)
+    return resources.get(
+        "env",
+        key,
+        lambda: rig_env(suite, task, cameras, rig, height=height, width=width, hard_reset=False),
+    )
+
+
+# ------------------------------------------------------------------------ recorded episodes
+
+
+@dataclass(frozen=True)
+class RecordJob:
+    """One episode to record.
+
+    Attributes:
+        suite / task / init_state / seed: which LIBERO episode.
+        out: the episode store's folder (created if needed).
+        cameras: camera names to render; rig: MV-Bench azimuths to add as cameras ``mv_<az>``.
+        height / width: image size in pixels.
+        actions: (T, 7) project actions to replay instead of running the expert.
+        keep_failed: also store expert rollouts that fail the task (dropped by default).
+    """
+
+    suite: str
+    task: int
+    init_state: int
+    out: str
+    cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    rig: tuple[int, ...] = ()
+    height: int = 128
+    width: int = 128
+    seed: int = 0
+    actions: np.ndarray | None = field(default=None, compare=False)
+    keep_failed: bool = False
+
+    @property
+    def name(self) -> str:
+        return f"{self.suite}_task{self.task:02d}_init{self.init_state:02d}"
+
+
+def record(job: RecordJob, resources: Resources | None = None) -> dict:
+    """Record one episode into its store. Returns the row: ``present`` when the store has it,
+    ``skipped`` for an expert rollout that failed (unless ``keep_failed``), else ``written``,
+    with the episode's ``name`` (and ``success``, ``steps`` when it ran). ``resources`` keeps
+    the simulator and the store for the next job (closed at the end when not given)."""
+    if resources is None:
+        with Resources() as resources:
+            return record(job, resources)
+    store = resources.get("store", job.out, lambda: EpisodeStore(job.out, create=True))
+    if job.name in store:
+        return row("present", name=job.name)
+    env = _simulator(resources, job.suite, job.task, job.cameras, job.rig, job.height, job.width)
+    episode = rollout(env, job.init_state, job.seed, job.actions)
+    steps = len(episode.actions)
+    if not episode.success and job.actions is None and not job.keep_failed:
+        reason = "the expert's rollout failed the task"
+        return row("skipped", reason, name=job.name, success=False, steps=steps)
+    store.write(
+        job.name,
+        libero_episode(
+            env,
+            episode.states,
+            episode.actions,
+            np.arange(steps),
+            episode.success,
+            source="replay" if job.actions is not None else "fourdvla.sim.expert",
+            init_state=job.init_state,
+            seed=job.seed,
+        ),
+    )
+    return row("written", name=job.name, success=bool(episode.success), steps=steps)
+
+
+def record_all(jobs: Sequence[RecordJob], workers: int = 1, progress: bool = True) -> list[dict]:
+    """Record many episodes over ``workers`` processes (0: this one) with a progress bar.
+    Returns the rows in job order (``record``'s, or ``failed`` with the reason)."""
+    jobs = list(jobs)
+    for root in {job.out for job in jobs}:  # create each store once, before the workers race
+        EpisodeStore(root, create=True)
+
+    def successes(rows):
+        ran = [r for r in rows if "success" in r]
+        return {"success": f"{sum(r['success'] for r in ran)}/{len(ran)}"}
+
+    return run(
+        record,
+        jobs,
+        workers,
+        describe=lambda job: {"name": job.name},
+        progress=progress,
+        desc="episodes",
+        postfix=successes,
+    )
+
+
+# --------------------------------------------------------------------------- LIBERO demos
 
 
 @dataclass(frozen=True)
@@ -34,20 +177,6 @@ class DemoFile:
     suite: str
     task: int
     demos: tuple[str, ...]
-
-
-def find_task(bddl_file: str) -> tuple[str, int]:
-    """(suite, task index) of a BDDL file name, searched in every suite."""
-    from fourdvla.sim.env import MAX_STEPS, _libero
-
-    _, benchmark, *_ = _libero()
-    name = Path(bddl_file).name
-    for suite in MAX_STEPS:
-        bench = benchmark.get_benchmark_dict()[suite]()
-        for i in range(bench.get_num_tasks()):
-            if bench.get_task(i).bddl_file == name:
-                return suite, i
-    raise ValueError(f"bddl_file: {name!r} is not a task of any LIBERO suite")
 
 
 def _bddl_name(attrs) -> str:
@@ -65,7 +194,7 @@ def _bddl_name(attrs) -> str:
 
 def open_demo_file(path: str | Path) -> DemoFile:
     """Check a LIBERO demo file and find its task. ValueError names the file on any problem."""
-    import h5py
+    import h5py  # the sim extra
 
     try:
         with h5py.File(path, "r") as f:
@@ -97,11 +226,9 @@ def episode_name(demo_file: DemoFile, demo: str) -> str:
 
 
 def convert_demo(env, demo_file: DemoFile, demo: str, keep_failed: bool = False):
-    """Re-render one demo. Returns (Episode or None, reason it was dropped or None, no-ops)."""
-    import h5py
-
-    from fourdvla.data.store import Episode
-    from fourdvla.sim.record import render_states
+    """Re-render one demo. Returns (Episode or None, reason it was dropped or None, no-ops).
+    Raises ValueError, naming the demo, when its arrays are inconsistent."""
+    import h5py  # the sim extra
 
     where = f"{demo_file.path}: data/{demo}"
     with h5py.File(demo_file.path, "r") as f:
@@ -116,44 +243,32 @@ def convert_demo(env, demo_file: DemoFile, demo: str, keep_failed: bool = False)
     if xml is not None:
         env.load_model_xml(xml if isinstance(xml, str) else xml.decode())
     env.set_state(states[-1])
-    if not env.success() and not keep_failed:
+    success = env.success()
+    if not success and not keep_failed:
         return None, "replay fails the task", 0
     keep = ~noop_mask(actions)
     if not keep.any():
         return None, "only no-op actions", len(actions)
-    frames, proprio = render_states(env, states[keep])
-    project = np.stack([env.from_libero_action(a) for a in actions[keep]]).astype(np.float32)
-    metadata = {
-        "source": "libero demo",
-        "file": str(demo_file.path),
-        "demo": demo,
-        "suite": demo_file.suite,
-        "task": demo_file.task,
-        "robot": "franka_panda",
-        "success": bool(env.success()),
-        "control_hz": CONTROL_HZ,
-        "noops_removed": int((~keep).sum()),
-        "action_units": "LIBERO OSC_POSE controller units",
-        "image_orientation": "vertical flip of MuJoCo's render (geometrically correct)",
-    }
-    episode = Episode(
-        instruction=env.instruction,
-        actions=project,
-        cameras=frames,
-        timestamps=np.flatnonzero(keep) / CONTROL_HZ,  # original times, gaps where no-ops were
-        proprio=proprio,
-        metadata=metadata,
-        extras={"states": states[keep], "model_xml": np.bytes_(env.model_xml())},
+    episode = libero_episode(
+        env,
+        states[keep],
+        np.stack([env.from_libero_action(a) for a in actions[keep]]),
+        np.flatnonzero(keep),  # the original times, with gaps where no-ops were
+        success,
+        source="libero demo",
+        file=str(demo_file.path),
+        demo=demo,
+        noops_removed=int((~keep).sum()),
     )
     return episode, None, int((~keep).sum())
 
 
 @dataclass(frozen=True)
 class RenderJob:
-    """Demos of one file to render into ``store`` with these cameras and size."""
+    """One demo of a file to render into ``store`` with these cameras and size."""
 
     demo_file: DemoFile
-    demos: tuple[str, ...]
+    demo: str
     store: str
     cameras: tuple[str, ...]
     rig: tuple[int, ...]
@@ -161,58 +276,35 @@ class RenderJob:
     width: int
     keep_failed: bool = False
 
+    @property
+    def name(self) -> str:
+        return episode_name(self.demo_file, self.demo)
 
-def _render_worker(jobs: Sequence[RenderJob], queue) -> None:
-    from fourdvla.data.store import EpisodeStore
-    from fourdvla.sim.env import LiberoEnv
-    from fourdvla.sim.rig import LIBERO_TABLETOP_RIG
 
-    env, key = None, None
-    for job in jobs:
-        store = EpisodeStore(job.store)
-        rig = LIBERO_TABLETOP_RIG.cameras(job.rig) if job.rig else []
-        for demo in job.demos:
-            name = episode_name(job.demo_file, demo)
-            try:
-                if name in store:
-                    queue.put({"name": name, "status": "present"})
-                    continue
-                wanted = (job.demo_file.suite, job.demo_file.task)
-                if key != wanted:
-                    if env is not None:
-                        env.close()
-                    env = LiberoEnv(
-                        *wanted,
-                        cameras=tuple(job.cameras) + tuple(s.name for s in rig),
-                        extra_cameras=rig,
-                        height=job.height,
-                        width=job.width,
-                        hard_reset=False,
-                    )
-                    key = wanted
-                episode, reason, noops = convert_demo(env, job.demo_file, demo, job.keep_failed)
-                if episode is None:
-                    queue.put({"name": name, "status": "dropped", "reason": reason})
-                    continue
-                store.write(name, episode)
-                queue.put(
-                    {
-                        "name": name,
-                        "status": "written",
-                        "steps": len(episode),
-                        "noops_removed": noops,
-                    }
-                )
-            except Exception as exc:  # noqa: BLE001 - a bad demo is reported, the rest goes on
-                queue.put(
-                    {"name": name, "status": "dropped", "reason": f"{type(exc).__name__}: {exc}"}
-                )
+def render_demo(job: RenderJob, resources: Resources) -> dict:
+    """Re-render one demo into its store. Returns the row: ``present``, ``skipped`` with the
+    reason it was dropped, or ``written`` with its ``steps`` and ``noops_removed``."""
+    store = resources.get("store", job.store, lambda: EpisodeStore(job.store))
+    if job.name in store:
+        return row("present", name=job.name)
+    demo_file = job.demo_file
+    env = _simulator(
+        resources, demo_file.suite, demo_file.task, job.cameras, job.rig, job.height, job.width
+    )
+    try:
+        episode, reason, noops = convert_demo(env, job.demo_file, job.demo, job.keep_failed)
+    except ValueError as exc:  # a malformed demo: dropped, named
+        return row("skipped", str(exc), name=job.name)
+    if episode is None:
+        return row("skipped", reason, name=job.name)
+    store.write(job.name, episode)
+    return row("written", name=job.name, steps=len(episode), noops_removed=noops)
 
 
 def convert(
     paths: Sequence[str | Path],
     store_root: str | Path,
-    cameras: Sequence[str] = ("agentview", "robot0_eye_in_hand"),
+    cameras: Sequence[str] = DEFAULT_CAMERAS,
     rig: Sequence[int] = (),
     height: int = 128,
     width: int = 128,
@@ -220,67 +312,39 @@ def convert(
     keep_failed: bool = False,
     progress: bool = True,
 ) -> dict:
-    """Convert LIBERO demo files into the episode store. Returns the report: per-demo results,
-    counts of written / already present / dropped demos, the drop reasons, no-ops removed."""
-    import multiprocessing as mp
-    import queue as queues
-
-    from tqdm import tqdm
-
-    from fourdvla.data.store import EpisodeStore
-
+    """Convert LIBERO demo files into the episode store. Returns the report: per-demo rows,
+    counts of written / already present / dropped demos (skipped or failed; ``failed`` counts
+    those apart), the drop reasons, no-ops removed."""
     EpisodeStore(store_root, create=True)
-    results, jobs = [], []
+    refused, jobs = [], []
     for path in paths:
         try:
             demo_file = open_demo_file(path)
         except ValueError as exc:
-            results.append({"name": str(path), "status": "dropped", "reason": str(exc)})
+            refused.append(row("skipped", str(exc), name=str(path)))
             continue
-        for i in range(workers):  # split each file's demos over the workers
-            demos = demo_file.demos[i::workers]
-            if demos:
-                jobs.append(
-                    RenderJob(
-                        demo_file,
-                        demos,
-                        str(store_root),
-                        tuple(cameras),
-                        tuple(rig),
-                        height,
-                        width,
-                        keep_failed,
-                    )
-                )
-    total = len(results) + sum(len(j.demos) for j in jobs)
-    context = mp.get_context("spawn")  # each worker makes its own renderer
-    queue = context.Queue()
-    procs = [
-        context.Process(target=_render_worker, args=(jobs[i::workers], queue))
-        for i in range(workers)
-        if jobs[i::workers]
-    ]
-    for p in procs:
-        p.start()
-    with tqdm(total=total, initial=len(results), desc="demos", disable=not progress) as bar:
-        while len(results) < total:
-            try:
-                results.append(queue.get(timeout=5))
-                bar.update()
-            except queues.Empty:
-                if not any(p.is_alive() for p in procs):
-                    results.append(
-                        {"name": "?", "status": "dropped", "reason": "a worker process died"}
-                    )
-                    break
-    for p in procs:
-        p.join()
-    status = Counter(r["status"] for r in results)
+        options = dict(cameras=tuple(cameras), rig=tuple(rig), height=height, width=width)
+        jobs += [
+            RenderJob(demo_file, demo, str(store_root), **options, keep_failed=keep_failed)
+            for demo in demo_file.demos
+        ]
+    rows = refused + run(
+        render_demo,
+        jobs,
+        workers,
+        describe=lambda job: {"name": job.name},
+        progress=progress,
+        desc="demos",
+        initial=len(refused),
+    )
+    status = Counter(r["status"] for r in rows)
+    dropped = [r for r in rows if r["status"] in ("skipped", "failed")]
     return {
         "written": status["written"],
         "present": status["present"],
-        "dropped": status["dropped"],
-        "drop_reasons": dict(Counter(r["reason"] for r in results if r["status"] == "dropped")),
-        "noops_removed": sum(r.get("noops_removed", 0) for r in results),
-        "demos": results,
+        "dropped": len(dropped),
+        "failed": status["failed"],
+        "drop_reasons": dict(Counter(r["reason"] for r in dropped)),
+        "noops_removed": sum(r.get("noops_removed", 0) for r in rows),
+        "demos": rows,
     }

@@ -30,10 +30,16 @@ import shutil
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from fourdvla.data.dataset import EpisodeDataset
+from fourdvla.data.store import EpisodeStore
+from fourdvla.jobs import error_reason, row, run
+from fourdvla.normalize import ActionNormalizer, ActionStatistics
 
 MANIFEST = "manifest.json"
 SHARD_FILE = "shard.json"
@@ -75,50 +81,43 @@ def plan_shards(sources: Sequence[str | Path], per_shard: int) -> list[ShardPlan
     ]
 
 
-def _convert_shard(plan: ShardPlan, out: Path, convert: Callable):
-    """Convert one shard's sources, yielding a result row per source. ``convert(source) ->
-    (Episode, counts)`` raises ValueError (or anything) with the reason to skip a source."""
-    from fourdvla.data.store import EpisodeStore
-
-    root = out / plan.name
+def _convert_shard(plan: ShardPlan, resources, out: str, convert: Callable):
+    """Convert one shard's sources, yielding a result row per source (``fourdvla.jobs``).
+    ``convert(source) -> (Episode, counts)`` raises ValueError (or anything) with the reason to
+    skip a source."""
+    root = Path(out) / plan.name
     done = root / SHARD_FILE
     if done.exists():
         summary = json.loads(done.read_text())
         if tuple(summary["sources"]) == plan.sources:
-            for row in summary["rows"]:
-                yield {**row, "status": "present" if row["status"] == "written" else row["status"]}
+            for kept in summary["rows"]:
+                yield {
+                    **kept,
+                    "status": "present" if kept["status"] == "written" else kept["status"],
+                }
             return
         shutil.rmtree(root)  # its sources changed: none of its old episodes belongs to it now
     store = EpisodeStore(root, create=True)
     rows = []
     for source in plan.sources:
-        row = {"source": source, "shard": plan.name}
+        where = {"source": source, "shard": plan.name}
         try:
             name = convert.name(source)
-            row["name"] = name
+            where["name"] = name
             if name in store:
-                row.update(status="written", resumed=True)
+                result = row("present", **where)
             else:
                 episode, counts = convert(source)
                 store.write(name, episode)
-                row.update(status="written", **counts)
-            row.update(steps=store.index[name]["steps"], bytes=store.index[name]["bytes"])
-            row["sha256"] = sha256(store.path(name))
+                result = row("written", **where, **counts)
+            result.update(steps=store.index[name]["steps"], bytes=store.index[name]["bytes"])
+            result["sha256"] = sha256(store.path(name))
         except Exception as exc:  # noqa: BLE001 - one bad episode is reported, the rest goes on
-            row.update(
-                status="skipped",
-                reason=str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}",
-            )
-        rows.append(row)
-        yield row
+            reason = str(exc) if isinstance(exc, ValueError) else error_reason(exc)
+            result = row("skipped", reason, **where)
+        rows.append(result)
+        yield result
     _write_json(done, {"sources": list(plan.sources), "rows": rows})
-
-
-def _worker(plans: Sequence[ShardPlan], out: str, convert: Callable, queue) -> None:
-    for plan in plans:
-        for row in _convert_shard(plan, Path(out), convert):
-            queue.put(row)
-    queue.put(None)  # this worker is done
 
 
 def run_sharded(
@@ -129,14 +128,13 @@ def run_sharded(
     workers: int = 1,
     progress: bool = True,
 ) -> dict:
-    """Convert every shard with ``workers`` processes; write the manifest and the report.
+    """Convert every shard with ``workers`` processes (one: in this process); write the
+    manifest and the report.
 
     ``convert`` must pickle (a module-level class instance) and have ``name(source) -> str``.
     ``settings`` (JSON) is kept in the manifest; a re-run into the same folder must pass the same.
     Returns the report.
     """
-    from tqdm import tqdm
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     previous = out / MANIFEST
@@ -145,55 +143,22 @@ def run_sharded(
         if old != json.loads(json.dumps(settings, default=str)):
             raise ValueError(f"{out}: converted with other settings ({old}); use a new folder")
     _write_json(previous, {"format": FORMAT, "settings": settings, "shards": [], "complete": False})
-    total = sum(len(p.sources) for p in plans)
-    workers = max(1, min(workers, len(plans)))
     rows = []
     try:
-        with tqdm(total=total, desc="episodes", disable=not progress, dynamic_ncols=True) as bar:
-            for row in _results(plans, out, convert, workers):
-                rows.append(row)
-                bar.update()
-                bar.set_postfix(skipped=sum(r["status"] == "skipped" for r in rows))
+        run(
+            partial(_convert_shard, out=str(out), convert=convert),
+            plans,
+            workers=0 if workers <= 1 else workers,  # one: no process to start, nothing to pickle
+            describe=lambda plan: {"shard": plan.name},
+            progress=progress,
+            desc="episodes",
+            total=sum(len(p.sources) for p in plans),
+            postfix=lambda rows: {"skipped": sum(r["status"] == "skipped" for r in rows)},
+            on_row=rows.append,
+        )
     finally:  # interrupted too: the manifest lists the shards completed so far
         report = write_manifest(out, plans, settings, rows)
     return report
-
-
-def _results(plans: Sequence[ShardPlan], out: Path, convert: Callable, workers: int):
-    """Per-episode result rows as the workers finish them (one worker: in this process)."""
-    import multiprocessing as mp
-    import queue as queues
-
-    if workers == 1:
-        for plan in plans:
-            yield from _convert_shard(plan, out, convert)
-        return
-    context = mp.get_context("spawn")  # no fork of a parent holding threads and open files
-    queue = context.Queue()
-    procs = [
-        context.Process(target=_worker, args=(plans[i::workers], str(out), convert, queue))
-        for i in range(workers)
-    ]
-    for p in procs:
-        p.start()
-    finished = 0
-    try:
-        while finished < len(procs):
-            try:
-                row = queue.get(timeout=5)
-            except queues.Empty:
-                if not any(p.is_alive() for p in procs):
-                    break  # a worker died; its shard stays incomplete for the next run
-                continue
-            if row is None:
-                finished += 1
-            else:
-                yield row
-    finally:
-        for p in procs:
-            if p.is_alive() and finished < len(procs):
-                p.terminate()
-            p.join()
 
 
 def write_manifest(out: Path, plans: Sequence[ShardPlan], settings: dict, rows: list[dict]) -> dict:
@@ -204,7 +169,9 @@ def write_manifest(out: Path, plans: Sequence[ShardPlan], settings: dict, rows: 
         if not done.exists():
             shards.append({"name": plan.name, "complete": False})
             continue
-        kept = [r for r in json.loads(done.read_text())["rows"] if r["status"] == "written"]
+        kept = [
+            r for r in json.loads(done.read_text())["rows"] if r["status"] in ("written", "present")
+        ]
         shards.append(
             {
                 "name": plan.name,
@@ -216,13 +183,13 @@ def write_manifest(out: Path, plans: Sequence[ShardPlan], settings: dict, rows: 
         )
     complete = all(s["complete"] for s in shards)
     status = Counter(r["status"] for r in rows)
-    resumed = sum(bool(r.get("resumed")) for r in rows) + status["present"]
     reasons = Counter(r["reason"] for r in rows if r["status"] == "skipped")
     report = {
         "sources": sum(len(p.sources) for p in plans),
-        "written": status["written"] - sum(bool(r.get("resumed")) for r in rows),
-        "present": resumed,
+        "written": status["written"],
+        "present": status["present"],
         "skipped": status["skipped"],
+        "failed": status["failed"],  # shards whose worker died: converted again on a re-run
         "reasons": dict(reasons),
         "complete": complete,
         "rows": rows,
@@ -307,9 +274,6 @@ class ShardStream(torch.utils.data.IterableDataset):
         batch_size: int = 1,
         shuffle_buffer: int = 256,
     ):
-        from fourdvla.data.store import EpisodeStore
-        from fourdvla.normalize import ActionNormalizer, ActionStatistics
-
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is not in 0..{world_size - 1}")
         if batch_size < 1:
@@ -356,8 +320,6 @@ class ShardStream(torch.utils.data.IterableDataset):
 
     def datasets(self) -> dict:
         """Shard name -> EpisodeDataset (opened lazily, in each worker)."""
-        from fourdvla.data.dataset import EpisodeDataset
-
         if self._datasets is None:
             self._datasets = {}
             for shard, names in self.episodes.items():

@@ -19,17 +19,18 @@
 from __future__ import annotations
 
 import atexit
+import ctypes.util
 import gc
 import os
 import weakref
+import xml.etree.ElementTree as ET
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fourdvla.geometry import look_at
+from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG, CameraSpec
 
 # Step limits after the wait steps (OpenVLA / openpi protocol; LeRobot uses 280 for spatial).
 MAX_STEPS = {
@@ -40,25 +41,23 @@ MAX_STEPS = {
     "libero_90": 400,
 }
 WAIT_STEPS = 10
+CONTROL_HZ = 20  # LIBERO's control rate: actions per second
 NOOP = np.array([0, 0, 0, 0, 0, 0, 0], dtype=np.float64)  # project convention: gripper 0 = open
-DEFAULT_CAMERAS = ("agentview", "robot0_eye_in_hand")
 BASE_BODY = "robot0_base"
 
 
-def _configure_renderer() -> None:
-    """Headless rendering: EGL by default, OSMesa when EGL's library is missing.
+def renderer() -> str:
+    """Choose headless rendering, EGL or OSMesa when EGL's library is missing, and return it.
 
-    Must run before robosuite / mujoco are imported; the user's MUJOCO_GL always wins.
+    Runs before LIBERO (robosuite, mujoco) is first imported, which reads the choice; the user's
+    MUJOCO_GL always wins. It changes ``os.environ``, so it runs when first needed, not at import.
     """
     if "MUJOCO_GL" not in os.environ:
-        import ctypes.util
-
-        backend = "egl" if ctypes.util.find_library("EGL") else "osmesa"
-        os.environ["MUJOCO_GL"] = backend
+        os.environ["MUJOCO_GL"] = "egl" if ctypes.util.find_library("EGL") else "osmesa"
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    return os.environ["MUJOCO_GL"]
 
 
-_configure_renderer()
 # Environments still open, closed at interpreter exit before robosuite terminates the EGL
 # display (otherwise their GL contexts are freed after it, which prints EGL errors). The hook
 # is registered after the first environment exists: atexit runs hooks last-in first-out and
@@ -72,26 +71,10 @@ def _close_open_envs() -> None:
     gc.collect()  # render contexts of simulations a hard reset replaced, still in cycles
 
 
-@dataclass(frozen=True)
-class CameraSpec:
-    """An added camera: position and look-at target in the simulator's world frame (metres),
-    vertical field of view in degrees. The image's up direction is world +z."""
-
-    name: str
-    position: tuple[float, float, float]
-    target: tuple[float, float, float]
-    fovy: float = 45.0
-
-    def mujoco_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """(position, quaternion w x y z) of the MuJoCo camera: it looks along its -z, y up."""
-        cam_to_world = look_at(self.position, self.target)  # OpenCV axes
-        rotation = cam_to_world[:3, :3] @ np.diag([1.0, -1.0, -1.0])
-        x, y, z, w = Rotation.from_matrix(rotation).as_quat()
-        return np.asarray(self.position, dtype=np.float64), np.array([w, x, y, z])
-
-
 def _libero():
-    """Import LIBERO lazily, with a clear error when the ``sim`` extra is missing."""
+    """Import LIBERO (the ``sim`` extra) once the renderer is chosen, with a clear error when it
+    is missing."""
+    renderer()
     try:
         import robosuite
         from libero.libero import benchmark, get_libero_path
@@ -113,9 +96,19 @@ def suite_tasks(suite: str) -> list[str]:
     return [bench.get_task(i).language for i in range(bench.get_num_tasks())]
 
 
-def _camera_element(spec: CameraSpec):
-    import xml.etree.ElementTree as ET
+def find_task(bddl_file: str) -> tuple[str, int]:
+    """(suite, task index) of a BDDL file name, searched in every suite."""
+    _, benchmark, *_ = _libero()
+    name = Path(bddl_file).name
+    for suite in MAX_STEPS:
+        bench = benchmark.get_benchmark_dict()[suite]()
+        for i in range(bench.get_num_tasks()):
+            if bench.get_task(i).bddl_file == name:
+                return suite, i
+    raise ValueError(f"bddl_file: {name!r} is not a task of any LIBERO suite")
 
+
+def _camera_element(spec: CameraSpec):
     pos, quat = spec.mujoco_pose()
     return ET.Element(
         "camera",
@@ -130,11 +123,7 @@ def _camera_element(spec: CameraSpec):
 def _localise_model_xml(xml: str, cameras: Sequence[CameraSpec]) -> str:
     """Point a recorded scene's mesh and texture files at this machine's robosuite and LIBERO
     assets, and add the cameras it lacks."""
-    import xml.etree.ElementTree as ET
-
-    import robosuite
-    from libero.libero import get_libero_path
-
+    robosuite, _, get_libero_path, *_ = _libero()
     roots = {
         "/robosuite/models/assets/": Path(robosuite.__file__).parent / "models" / "assets",
         "/assets/": Path(get_libero_path("assets")),
@@ -236,7 +225,7 @@ class LiberoEnv:
             has_renderer=False,
             has_offscreen_renderer=bool(self.cameras),
             camera_names=[],
-            control_freq=20,
+            control_freq=CONTROL_HZ,
             horizon=WAIT_STEPS + self.max_steps + 1000,
             ignore_done=True,  # episode ends are decided here, by max_steps
             hard_reset=hard_reset,
@@ -272,7 +261,7 @@ class LiberoEnv:
 
     def camera(self, name: str) -> dict:
         """Render one camera now: the contract's {rgb, depth, K, cam_to_base}."""
-        from robosuite.utils import camera_utils
+        from robosuite.utils import camera_utils  # the sim extra, imported by now
 
         if name not in self.cameras:
             raise ValueError(f"camera: {name!r} was not requested (have {list(self.cameras)})")
@@ -421,3 +410,13 @@ class LiberoEnv:
             self.sim._render_context_offscreen = None
         self.raw.close()
         _OPEN.discard(self)
+
+
+def rig_env(
+    suite: str, task: int, cameras: Sequence[str], rig: Sequence[int] = (), **kwargs
+) -> LiberoEnv:
+    """A ``LiberoEnv`` rendering ``cameras`` and the MV-Bench rig's views at the ``rig`` azimuths
+    (``mv_<azimuth>``, added to the scene); ``kwargs`` go to ``LiberoEnv``."""
+    views = LIBERO_TABLETOP_RIG.cameras(rig)
+    names = tuple(dict.fromkeys([*cameras, *(view.name for view in views)]))
+    return LiberoEnv(suite, task, cameras=names, extra_cameras=views, **kwargs)

@@ -1,57 +1,16 @@
-"""The MV-Bench camera rig (paper section 3.5 and its MV-Bench table) on LIBERO's table-top scene.
-
-Views sit on a horizontal circle around the workspace, all looking at one point. The circle is
-the default ``agentview`` camera swept around the vertical axis through its aim point, so azimuth
-0 *is* agentview: same position, direction and field of view. Azimuth is measured in degrees,
-counter-clockwise seen from above (from world +x towards +y). Training views: 0, 60, 120, 270,
-300, 330; test views 15 degrees from the nearest training view: 15, 45, 75, 105; 30 degrees: 30,
-90.
-
-The numbers below were measured on the libero_spatial scene (``agentview`` at world
-(0.6586, 0, 1.6104), looking down 38.9 degrees; its optical axis meets the table top z = 0.90 at
-(-0.2210, 0, 0.90)); ``tests/test_sim.py`` checks them against the live scene. All positions are in
-the simulator's world frame, metres.
+"""The MV-Bench rig's views in the live scene: how much of the workspace each sees, and a contact
+sheet of them all (``fourdvla sim rig``). The rig itself is plain data in
+``fourdvla.sim.cameras``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from fourdvla.geometry import project
-from fourdvla.sim.env import CameraSpec
+from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG, TEST_AZIMUTHS, TRAIN_AZIMUTHS
 
-TRAIN_AZIMUTHS = (0, 60, 120, 270, 300, 330)
-TEST_AZIMUTHS = {15: 15, 45: 15, 75: 15, 105: 15, 30: 30, 90: 30}  # azimuth -> offset to train
 WORKSPACE_MARGIN = 0.05  # metres around the movable objects' footprint
-
-
-@dataclass(frozen=True)
-class Rig:
-    """A circle of cameras: aim point, radius (horizontal distance to it) and camera height,
-    world frame, metres; vertical field of view in degrees."""
-
-    look_at: tuple[float, float, float] = (-0.2210, 0.0, 0.90)
-    radius: float = 0.8796
-    height: float = 1.6104
-    fovy: float = 45.0
-
-    def camera(self, azimuth: float) -> CameraSpec:
-        """The view at ``azimuth`` degrees, named ``mv_<azimuth>`` (e.g. ``mv_015``)."""
-        a = np.deg2rad(azimuth)
-        cx, cy, _ = self.look_at
-        position = (cx + self.radius * np.cos(a), cy + self.radius * np.sin(a), self.height)
-        return CameraSpec(f"mv_{round(azimuth) % 360:03d}", position, self.look_at, self.fovy)
-
-    def cameras(self, azimuths=None) -> list[CameraSpec]:
-        """The views at ``azimuths`` (default: all training and test views)."""
-        if azimuths is None:
-            azimuths = sorted({*TRAIN_AZIMUTHS, *TEST_AZIMUTHS})
-        return [self.camera(a) for a in azimuths]
-
-
-LIBERO_TABLETOP_RIG = Rig()
 
 
 def workspace_visibility(env, camera: str, tolerance: float = 0.02, grid: int = 24) -> float:
@@ -84,7 +43,7 @@ def contact_sheet(env, path, azimuths=None, axis_length: float = 0.15) -> dict[s
     """Render every rig view of ``env`` (which must have them as cameras) with the robot base
     axes drawn in (x red, y green, z blue, ``axis_length`` metres), write a PNG to ``path``, and
     return each view's workspace visibility."""
-    import matplotlib
+    import matplotlib  # the sim extra
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -23,13 +23,16 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fourdvla.sim.env import CameraSpec
+from fourdvla.data.droid import CONTROL_HZ
+from fourdvla.geometry import look_at
+from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG, CameraSpec
+from fourdvla.sim.env import LiberoEnv
+from fourdvla.sim.rollout import render_states, rollout
 
 EXTERIOR_BASELINE = 0.12  # metres, ZED 2
 WRIST_BASELINE = 0.063  # metres, ZED mini
 WRIST_FOVY = 70.0
 FINGER_OPEN = 0.04  # metres per Panda finger fully open
-CONTROL_HZ = 15  # DROID's rate
 
 
 def pose6(matrix: np.ndarray) -> np.ndarray:
@@ -42,8 +45,6 @@ def pose6(matrix: np.ndarray) -> np.ndarray:
 
 def _right_of(spec: CameraSpec, baseline: float, name: str) -> CameraSpec:
     """The camera ``baseline`` metres along ``spec``'s +x axis (OpenCV), looking the same way."""
-    from fourdvla.geometry import look_at
-
     x_axis = look_at(spec.position, spec.target)[:3, 0]
     shift = baseline * x_axis
     return CameraSpec(
@@ -78,9 +79,6 @@ class DroidLayoutWriter:
     """Renders episodes of one task; keeps the simulator between episodes."""
 
     def __init__(self, config: DroidLayoutEpisode):
-        from fourdvla.sim.env import LiberoEnv
-        from fourdvla.sim.rig import LIBERO_TABLETOP_RIG
-
         self.config = config
         ext1, ext2, wrist = config.serials
         specs = []
@@ -105,7 +103,7 @@ class DroidLayoutWriter:
         self.env.close()
 
     def _place_wrist(self) -> None:
-        from robosuite.utils import camera_utils
+        from robosuite.utils import camera_utils  # the sim extra, imported by the LiberoEnv
 
         sim, wrist = self.env.sim, self.config.serials[2]
         hand = camera_utils.get_camera_extrinsic_matrix(sim, "robot0_eye_in_hand")  # OpenCV
@@ -119,12 +117,8 @@ class DroidLayoutWriter:
         sim.forward()
 
     def _states(self) -> np.ndarray:
-        from fourdvla.sim.record import RecordJob, rollout
-
         c = self.config
-        job = RecordJob(c.suite, c.task, c.init_state, out="")
-        states, _, _ = rollout(self.env, job)
-        states = states[:: c.stride][: c.max_steps]
+        states = rollout(self.env, c.init_state).states[:: c.stride][: c.max_steps]
         if c.hold is not None:
             step, extra = c.hold
             states = np.concatenate(
@@ -140,32 +134,55 @@ class DroidLayoutWriter:
         """Render one episode into ``episode_dir`` (DROID's raw layout). With
         ``calibration_dir``, add the episode's entries to its ``cam2base_extrinsics.json`` and
         ``intrinsics.json`` (created or extended). Returns the episode folder."""
-        import h5py
-
         c = self.config
-        env = self.env
-        ext1, ext2, wrist = c.serials
         episode_dir = Path(episode_dir)
         (episode_dir / "recordings" / "MP4").mkdir(parents=True, exist_ok=True)
         uuid = f"{c.lab}+{episode_dir.name}"
-        rng = np.random.default_rng(zlib.crc32(uuid.encode()))
+        frames, proprio = render_states(self.env, self._states(), self._place_wrist)
+        ee_pose = proprio[:, :6].astype(np.float64)
+        fingers = np.abs(proprio[:, 6:8]).sum(axis=1).astype(np.float64)
+        gripper = np.clip(1.0 - fingers / (2 * FINGER_OPEN), 0.0, 1.0)
+        improved, intrinsics, truth = self._write_trajectory(
+            episode_dir, frames, ee_pose, gripper, np.random.default_rng(zlib.crc32(uuid.encode()))
+        )
+        ext1, ext2, wrist = c.serials
+        metadata = {
+            "uuid": uuid,
+            "lab": c.lab,
+            "current_task": self.env.instruction,
+            "trajectory_length": len(ee_pose),
+            "success": True,
+            "ext1_cam_serial": ext1,
+            "ext2_cam_serial": ext2,
+            "wrist_cam_serial": wrist,
+            "hdf5_path": "trajectory.h5",
+            "ext1_mp4_path": f"recordings/MP4/{ext1}.mp4",
+            "ext2_mp4_path": f"recordings/MP4/{ext2}.mp4",
+            "wrist_mp4_path": f"recordings/MP4/{wrist}.mp4",
+        }
+        (episode_dir / f"metadata_{uuid}.json").write_text(json.dumps(metadata, indent=2))
+        np.savez_compressed(episode_dir / "fourdvla_truth.npz", ee_pose=ee_pose, **truth)
+        if calibration_dir is not None:
+            calibration_dir = Path(calibration_dir)
+            calibration_dir.mkdir(parents=True, exist_ok=True)
+            for file, entry in (
+                ("cam2base_extrinsics.json", improved),
+                ("intrinsics.json", intrinsics),
+            ):
+                path = calibration_dir / file
+                data = json.loads(path.read_text()) if path.exists() else {}
+                data[uuid] = {k: v for k, v in entry.items()}
+                path.write_text(json.dumps(data, indent=1, default=float))
+        return episode_dir
 
-        frames: dict[str, dict[str, list]] = {n: {} for n in env.cameras}
-        ee_pose, gripper = [], []
-        for state in self._states():
-            env.set_state(state)
-            self._place_wrist()
-            for name in env.cameras:
-                for key, value in env.camera(name).items():
-                    frames[name].setdefault(key, []).append(value)
-            proprio = env.proprio()
-            ee_pose.append(proprio[:6])
-            fingers = np.abs(proprio[6:8]).sum()
-            gripper.append(float(np.clip(1.0 - fingers / (2 * FINGER_OPEN), 0.0, 1.0)))
-        frames = {n: {k: np.stack(v) for k, v in f.items()} for n, f in frames.items()}
-        ee_pose, gripper = np.stack(ee_pose).astype(np.float64), np.asarray(gripper)
+    def _write_trajectory(self, episode_dir: Path, frames, ee_pose, gripper, rng):
+        """``trajectory.h5`` and the stereo videos. Returns the improved exterior calibration,
+        the intrinsics per serial and the truth arrays (depth, K, cam_to_base per serial)."""
+        import h5py  # the sim extra
+
+        c = self.config
+        wrist = c.serials[2]
         steps = len(ee_pose)
-
         ee_matrix = np.tile(np.eye(4), (steps, 1, 1))
         ee_matrix[:, :3, :3] = Rotation.from_euler("xyz", ee_pose[:, 3:]).as_matrix()
         ee_matrix[:, :3, 3] = ee_pose[:, :3]
@@ -211,40 +228,12 @@ class DroidLayoutWriter:
                 truth[f"{serial}_depth"] = left["depth"]
                 truth[f"{serial}_K"] = left["K"]
                 truth[f"{serial}_cam_to_base"] = left["cam_to_base"]
-
-        metadata = {
-            "uuid": uuid,
-            "lab": c.lab,
-            "current_task": env.instruction,
-            "trajectory_length": steps,
-            "success": True,
-            "ext1_cam_serial": ext1,
-            "ext2_cam_serial": ext2,
-            "wrist_cam_serial": wrist,
-            "hdf5_path": "trajectory.h5",
-            "ext1_mp4_path": f"recordings/MP4/{ext1}.mp4",
-            "ext2_mp4_path": f"recordings/MP4/{ext2}.mp4",
-            "wrist_mp4_path": f"recordings/MP4/{wrist}.mp4",
-        }
-        (episode_dir / f"metadata_{uuid}.json").write_text(json.dumps(metadata, indent=2))
-        np.savez_compressed(episode_dir / "fourdvla_truth.npz", ee_pose=ee_pose, **truth)
-        if calibration_dir is not None:
-            calibration_dir = Path(calibration_dir)
-            calibration_dir.mkdir(parents=True, exist_ok=True)
-            for file, entry in (
-                ("cam2base_extrinsics.json", improved),
-                ("intrinsics.json", intrinsics),
-            ):
-                path = calibration_dir / file
-                data = json.loads(path.read_text()) if path.exists() else {}
-                data[uuid] = {k: v for k, v in entry.items()}
-                path.write_text(json.dumps(data, indent=1, default=float))
-        return episode_dir
+        return improved, intrinsics, truth
 
 
 def write_video(path: str | Path, frames: np.ndarray, fps: int = CONTROL_HZ, crf: int = 12) -> None:
     """(T, H, W, 3) uint8 RGB -> H.264 MP4 (as DROID's recordings), near-lossless at crf 12."""
-    import av
+    import av  # the droid extra
 
     frames = np.asarray(frames)
     with av.open(str(path), "w") as container:

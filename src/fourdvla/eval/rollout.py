@@ -1,0 +1,89 @@
+"""One closed-loop episode: the policy drives a LIBERO simulator until success or the step
+limit, under the common protocol (reset, 10 wait steps, then the policy)."""
+
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+from fourdvla.jobs import error_reason
+from fourdvla.sim.env import CONTROL_HZ
+
+
+@dataclass(frozen=True)
+class EvalJob:
+    """One episode. ``camera_map`` maps the model's view names to simulator camera names (the
+    identity for LIBERO; the primary view to ``mv_<azimuth>`` for MV-Bench)."""
+
+    suite: str
+    task: int
+    init_state: int
+    seed: int
+    camera_map: tuple[tuple[str, str], ...]
+    rig: tuple[int, ...] = ()
+    group: str = ""
+
+    @property
+    def key(self) -> str:
+        views = ",".join(f"{v}={c}" for v, c in self.camera_map)
+        return f"{self.suite}/{self.task}/{self.init_state}/{self.seed}/{views}"
+
+    def record(self, success: bool, steps: int, **fields) -> dict:
+        """The episode's record (a line of ``episodes.jsonl``; LeRobot's reward fields)."""
+        return {
+            "key": self.key,
+            "group": self.group,
+            "suite": self.suite,
+            "task": self.task,
+            "init_state": self.init_state,
+            "seed": self.seed,
+            "camera_map": dict(self.camera_map),
+            "success": bool(success),
+            "steps": steps,
+            "sum_reward": float(success),
+            "max_reward": float(success),
+            **fields,
+        }
+
+
+def run_episode(env, policy, job: EvalJob, max_steps: int = 0, video_path: Path | None = None):
+    """One closed-loop episode (``max_steps``: 0 = the suite's limit); the policy executes its
+    chunks as it was set to (``FourDVLAPolicy.act``). Returns the record; with ``video_path``,
+    writes the primary view's frames there."""
+    camera_map = dict(job.camera_map)
+    obs = env.reset(job.init_state, seed=job.seed)
+    policy.reset()
+    frames, success, steps = [], False, 0
+    limit = max_steps or env.max_steps
+    tick = time.perf_counter()
+    while steps < limit:
+        steps += 1
+        seen = {
+            "instruction": obs["instruction"],
+            "cameras": {view: obs["cameras"][cam] for view, cam in camera_map.items()},
+        }
+        obs, success, done = env.step(policy.act(seen))
+        if video_path is not None:
+            frames.append(obs["cameras"][next(iter(camera_map.values()))]["rgb"])
+        if success or done:
+            break
+    record = job.record(success, steps, episode_s=time.perf_counter() - tick)
+    if video_path is not None and frames:
+        import imageio.v2 as imageio  # the sim extra
+
+        video_path.parent.mkdir(parents=True, exist_ok=True)
+        imageio.mimwrite(video_path, frames, fps=CONTROL_HZ, macro_block_size=1)
+        record["video_path"] = str(video_path)
+    return record
+
+
+def crashed_record(job: EvalJob, exc: Exception) -> dict:
+    """The record of an episode that raised: a failure, with the error and where it came from."""
+    return job.record(
+        False,
+        0,
+        error=error_reason(exc),
+        traceback=traceback.format_exc(limit=5),
+    )

@@ -1,0 +1,204 @@
+"""Episodes over worker processes, resumable.
+
+Each worker (``fourdvla.jobs``) loads the checkpoint once and keeps one simulator while the task
+and cameras stay the same. Each finished episode is appended to ``episodes.jsonl`` at once, so an
+interrupted evaluation resumes and skips what is done; an episode that crashes is recorded as a
+failure with its error and the run goes on. ``settings.json`` holds what the stored episodes
+depend on (the checkpoint's hash, resolution, step limit, chunk execution, reset mode); resuming
+with other settings is refused. Episodes that never ran (the checkpoint failed to load, a worker
+died) are left for the next run.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+
+import torch
+
+from fourdvla.eval.rollout import EvalJob, crashed_record, run_episode
+from fourdvla.jobs import Resources, row, run
+from fourdvla.model import FourDVLA
+from fourdvla.policy import FourDVLAPolicy
+from fourdvla.sim.env import rig_env
+
+EPISODES_FILE = "episodes.jsonl"
+SETTINGS_FILE = "settings.json"
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """What is shared by all episodes of one evaluation."""
+
+    checkpoint: str
+    out: str
+    height: int = 256
+    width: int = 256
+    hard_reset: bool = True
+    max_steps: int = 0  # 0: the suite's limit
+    # Actions of each predicted chunk executed before the next prediction (ACT-style open loop;
+    # the frames in between still enter the policy's window). 1 re-plans every step.
+    execute: int = 1
+    videos_per_task: int = 1
+    device: str = "cpu"
+    extra: dict = field(default_factory=dict)
+
+
+def checkpoint_hash(checkpoint: str | Path) -> str:
+    """sha256 of the checkpoint's weights file."""
+    weights = Path(checkpoint) / "model.safetensors"
+    stat = weights.stat()
+    return _file_hash(str(weights.resolve()), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.cache  # keyed by size and mtime too: an evaluation asks twice, and 4B weights are 8 GB
+def _file_hash(path: str, size: int, mtime_ns: int) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def settings_fingerprint(settings: EvalSettings) -> dict:
+    """What an episode's result depends on besides its job key."""
+    return {
+        "checkpoint_sha256": checkpoint_hash(settings.checkpoint),
+        "height": settings.height,
+        "width": settings.width,
+        "max_steps": settings.max_steps,
+        "execute": settings.execute,
+        "hard_reset": settings.hard_reset,
+    }
+
+
+def _check_settings(out: Path, fingerprint: dict, has_episodes: bool) -> None:
+    """Refuse to resume episodes produced under other settings; then record the settings."""
+    path = out / SETTINGS_FILE
+    if has_episodes:
+        if not path.exists():
+            raise ValueError(
+                f"out: {out} has {EPISODES_FILE} but no {SETTINGS_FILE} to tell which checkpoint "
+                "and settings produced them; use another --out"
+            )
+        stored = json.loads(path.read_text())
+
+        def show(value):  # a hash's first 12 digits are enough to tell two apart
+            return value[:12] if isinstance(value, str) and len(value) == 64 else value
+
+        differ = [
+            f"{k} {show(stored.get(k))!r} (now {show(v)!r})"
+            for k, v in fingerprint.items()
+            if stored.get(k) != v
+        ]
+        if differ:
+            raise ValueError(
+                f"out: {out} holds episodes run with other settings: {', '.join(differ)}; "
+                "use another --out"
+            )
+    partial_file = path.with_suffix(".partial")
+    partial_file.write_text(json.dumps(fingerprint, indent=2))
+    os.replace(partial_file, path)  # atomic: a crash never leaves a half-written fingerprint
+
+
+def _load_policy(settings: EvalSettings) -> FourDVLAPolicy:
+    torch.set_num_threads(1)  # the workers share the cores
+    model = FourDVLA.from_pretrained(settings.checkpoint, device=settings.device)
+    return FourDVLAPolicy(model, execute=settings.execute)
+
+
+def _evaluate(item: tuple[EvalJob, str | None], resources: Resources, settings: EvalSettings):
+    """One episode in a worker. The row: ``written`` with its ``record``, a crashed episode's
+    too; the job fails (it did not run) only when the checkpoint cannot be loaded."""
+    job, video = item
+    policy = resources.get("policy", settings.checkpoint, lambda: _load_policy(settings))
+    try:
+        env = resources.get(
+            "env",
+            (job.suite, job.task, job.camera_map, job.rig),
+            lambda: rig_env(
+                job.suite,
+                job.task,
+                [camera for _, camera in job.camera_map],
+                job.rig,
+                height=settings.height,
+                width=settings.width,
+                hard_reset=settings.hard_reset,
+            ),
+        )
+        record = run_episode(env, policy, job, settings.max_steps, video and Path(video))
+    except Exception as exc:  # noqa: BLE001 - a crashed episode is a failure, not the end
+        resources.discard("env")  # it may be broken: free its renderer, build a new one
+        record = crashed_record(job, exc)
+    return row("written", key=job.key, record=record)
+
+
+def _video_path(settings: EvalSettings, job: EvalJob) -> str:
+    name = job.key.replace("/", "_").replace(",", "_").replace("=", "-")
+    return str(Path(settings.out) / "videos" / f"{name}.mp4")
+
+
+def _stored_records(path: Path) -> dict[str, dict]:
+    done = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:  # a line cut by a crash: run that episode again
+                continue
+            done[record["key"]] = record
+    return done
+
+
+def run_jobs(
+    jobs: Sequence[EvalJob], settings: EvalSettings, workers: int = 1, progress: bool = True
+) -> tuple[list[dict], list[str]]:
+    """Run what ``episodes.jsonl`` does not have yet. Returns the records of the episodes done
+    (in job order) and why the others did not run (each reason with its count); the jobs
+    without a record are run again on resume."""
+    out = Path(settings.out)
+    out.mkdir(parents=True, exist_ok=True)
+    done_file = out / EPISODES_FILE
+    done = _stored_records(done_file)
+    _check_settings(out, settings_fingerprint(settings), has_episodes=bool(done))
+    first = {}  # the first (init state, seed) of each task and camera set gets a video
+    for job in jobs:
+        first.setdefault((job.suite, job.task, job.camera_map), []).append(job.key)
+    videos = {k for keys in first.values() for k in keys[: settings.videos_per_task]}
+    todo = [
+        (job, _video_path(settings, job) if job.key in videos else None)
+        for job in jobs
+        if job.key not in done
+    ]
+    with open(done_file, "a") as f:
+
+        def store(result: dict) -> None:
+            if result["status"] == "written":
+                f.write(json.dumps(result["record"]) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+                done[result["key"]] = result["record"]
+
+        rows = run(
+            partial(_evaluate, settings=settings),
+            todo,
+            workers,
+            describe=lambda item: {"key": item[0].key},
+            progress=progress,
+            desc="episodes",
+            initial=len(jobs) - len(todo),
+            postfix=lambda _: {
+                "success": f"{sum(r['success'] for r in done.values())}/{len(done)}"
+            },
+            on_row=store,
+        )
+    not_run = Counter(r["reason"] for r in rows if r["status"] == "failed")
+    errors = [f"{reason} ({n} episodes did not run)" for reason, n in not_run.items()]
+    return [done[job.key] for job in jobs if job.key in done], errors
