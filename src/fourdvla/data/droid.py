@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from fourdvla.data.droid_recordings import DroidError, depth_array, stereo_frames
 from fourdvla.data.stereo import StereoMatcher, stereo_depth
 from fourdvla.data.trajectory import Preprocessing, Selection, Trajectory, select
 from fourdvla.geometry import resize_rgbd, rigidity_error
@@ -56,10 +57,6 @@ METADATA_SERIAL_KEYS = {
 IMPROVED_FILES = ("cam2base_extrinsics.json", "cam2base_extrinsic_superset.json")
 INTRINSICS_FILE = "intrinsics.json"
 CONTROL_HZ = 15
-
-
-class DroidError(ValueError):
-    """A raw episode that cannot be converted; the message is the reason."""
 
 
 @dataclass(frozen=True)
@@ -280,69 +277,6 @@ def baseline(raw: RawEpisode, serial: str, entry: dict) -> float:
     return value
 
 
-def read_frames(path: Path, steps: np.ndarray, total: int) -> np.ndarray:
-    """Decode the frames ``steps`` (sorted indices) of a video of ``total`` frames: (n, H, W, 3)."""
-    import av
-
-    wanted = set(int(s) for s in steps)
-    frames, count = [], 0
-    try:
-        with av.open(str(path)) as container:
-            for count, frame in enumerate(container.decode(video=0), start=1):
-                if count - 1 in wanted:
-                    frames.append(frame.to_ndarray(format="rgb24"))
-    except (av.error.FFmpegError, OSError) as exc:
-        raise DroidError(f"{path.name}: unreadable video ({exc})") from None
-    if count != total:
-        raise DroidError(f"{path.name}: {count} frames, trajectory has {total} steps")
-    return np.stack(frames)
-
-
-def stereo_frames(raw: RawEpisode, serial: str, steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Left and right images of the kept steps, (n, H, W, 3) each."""
-    folder, total = raw.folder / "recordings" / "MP4", len(raw.trajectory)
-    pair = folder / f"{serial}-stereo.mp4"
-    if pair.exists():
-        both = read_frames(pair, steps, total)
-        if both.shape[2] % 2:
-            raise DroidError(f"{pair.name}: odd width {both.shape[2]}, not two equal images")
-        half = both.shape[2] // 2
-        return both[:, :, :half], both[:, :, half:]
-    left, right = folder / f"{serial}_left.mp4", folder / f"{serial}_right.mp4"
-    if not (left.exists() and right.exists()):
-        raise DroidError(f"no stereo recording for camera {serial}")
-    left, right = read_frames(left, steps, total), read_frames(right, steps, total)
-    if left.shape != right.shape:
-        raise DroidError(
-            f"stereo frames of unequal size for camera {serial}: {left.shape[1:3]} and "
-            f"{right.shape[1:3]}"
-        )
-    return left, right
-
-
-def depth_array(
-    raw: RawEpisode, serial: str, steps: np.ndarray, size: tuple[int, int]
-) -> np.ndarray | None:
-    """Depth (n, H, W) metres from a processed release's file, or None when there is none."""
-    import h5py
-
-    path = raw.folder / "recordings" / "depth" / f"{serial}.h5"
-    if not path.exists():
-        return None
-    try:
-        with h5py.File(path, "r") as f:
-            data = f["depth"]
-            if len(data) != len(raw.trajectory) or tuple(data.shape[1:]) != tuple(size):
-                raise DroidError(f"{path.name}: depth {data.shape} does not match the video")
-            depth = data[np.asarray(steps)]
-    except (OSError, KeyError) as exc:
-        raise DroidError(f"{path.name}: unreadable depth ({exc})") from None
-    if depth.dtype == np.uint16:
-        depth = depth.astype(np.float32) / 1000.0
-    depth = np.asarray(depth, dtype=np.float32)
-    return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-
-
 def convert_episode(folder: str | Path, config: DroidConversion, calibration: Calibration):
     """One raw episode -> (Episode, Selection). Raises DroidError with the reason to skip it."""
     from fourdvla.data.store import Episode
@@ -365,10 +299,14 @@ def convert_episode(folder: str | Path, config: DroidConversion, calibration: Ca
     cameras, sources = {}, {}
     for camera, ((poses, pose_source), (entry, k_source)) in calibrated.items():
         serial = raw.serials[camera]
-        left, right = stereo_frames(raw, serial, steps)
+        left, right = stereo_frames(raw.folder, serial, steps, len(raw.trajectory))
         size = left.shape[1:3]
         K = intrinsics(entry, size)
-        depth = depth_array(raw, serial, steps, size) if config.depth != "stereo" else None
+        depth = (
+            depth_array(raw.folder, serial, steps, len(raw.trajectory), size)
+            if config.depth != "stereo"
+            else None
+        )
         if depth is None and config.depth == "array":
             raise DroidError(f"no depth file for camera {serial}")
         depth_source = "depth file"
