@@ -433,6 +433,28 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _experiment(args: argparse.Namespace) -> int:
+    """The paper's spatial experiments, resumable run by run (``fourdvla.experiments``)."""
+    from fourdvla import experiments  # the sim and train extras
+
+    quick = "-quick" if args.quick else ""
+    if args.name == "chaos":
+        protocol = experiments.ChaosProtocol.quick() if args.quick else experiments.ChaosProtocol()
+        run = experiments.run_chaos
+    else:
+        protocol = (
+            experiments.MVBenchProtocol.quick() if args.quick else experiments.MVBenchProtocol()
+        )
+        run = experiments.run_mvbench
+    results = args.results or f"benchmarks/results/{args.name}{quick}"
+    out = args.out or f"outputs/experiments/spatial{quick}"
+    summary = run(protocol, out, results, workers=args.workers)
+    table = Path(results) / "table.md"
+    print(table.read_text(), end="")
+    print(f"results: {results} ({'complete' if summary['complete'] else 'incomplete'})")
+    return 0
+
+
 def _serve(args: argparse.Namespace) -> int:
     """Serve a checkpoint over websocket (openpi protocol) and HTTP."""
     import os
@@ -627,6 +649,16 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--workers", type=int, default=2)
     demo.add_argument("--no-spatial", action="store_true", help="without the 3D embedding")
     demo.set_defaults(run=_demo)
+
+    exp = commands.add_parser(
+        "experiment", help="the paper's spatial experiments: coordinate chaos, MV-Bench"
+    )
+    exp.add_argument("name", choices=("chaos", "mvbench"))
+    exp.add_argument("--out", default="", help="recordings, runs and evaluations")
+    exp.add_argument("--results", default="", help="one JSON per finished run, then the summary")
+    exp.add_argument("--workers", type=int, default=2, help="simulator processes")
+    exp.add_argument("--quick", action="store_true", help="a smoke run of a few minutes")
+    exp.set_defaults(run=_experiment)
 
     sv = commands.add_parser("serve", help="serve a checkpoint to robots (websocket + HTTP)")
     sv.add_argument("checkpoint")

@@ -88,6 +88,21 @@ def check_dataset(dataset: EpisodeDataset, model: FourDVLA) -> None:
         )
 
 
+def check_recipe(out: str | Path, recipe: Recipe) -> None:
+    """Refuse a run folder trained (or being trained) with another recipe: resuming it would mix
+    two recipes in one model."""
+    path = Path(out) / "recipe.json"
+    if not path.exists():
+        return
+    stored = json.loads(path.read_text())
+    wanted = json.loads(json.dumps(recipe.to_dict()))  # tuples as JSON lists, like the file
+    differ = [f"{k} {stored.get(k)!r} (now {v!r})" for k, v in wanted.items() if stored.get(k) != v]
+    if differ:
+        raise ValueError(
+            f"out: {out} was trained with another recipe: {', '.join(differ)}; use another --out"
+        )
+
+
 def latest_checkpoint(out: Path) -> Path | None:
     pointer = out / CHECKPOINTS / LATEST
     if not pointer.exists():
@@ -371,6 +386,8 @@ def train(
     resume_from = latest_checkpoint(out) if resume else None
     if resume and resume_from is None:
         raise ValueError(f"resume: {out} has no complete checkpoint")
+    if resume:
+        check_recipe(out, recipe)
     accelerator = _accelerator(recipe, out, wandb)
     set_seed(recipe.seed)
     if not torch.cuda.is_available():

@@ -1,0 +1,193 @@
+"""``fourdvla experiment chaos``: coordinate-system chaos (the paper's appendix).
+
+One libero_spatial task's expert trajectories, each seen from some of the pool's rig views; each
+(trajectory, view) pair gets its own random robot frame (``fourdvla.data.chaos``): a z rotation
+drawn uniformly within the level's magnitude (levels 0-3: 0, 15, 30, 90 degrees) and a
+translation within 0.5 m per axis, at every level. The transform changes the action labels and
+the camera poses, never the images. Two arms, the same in all else: the single-view RGB model
+(no spatial embedding) and the RGB-D model with spatial vision tokens, each trained at each level
+with several seeds and tested closed loop without chaos from the pool's views. The paper's
+finding: both do well at level 0 (3D better, with less spread over views); as chaos rises the RGB
+model drops sharply and the 3D model holds.
+
+Outputs: one JSON per (arm, level, seed) run in the results folder, then ``summary.json``,
+``table.md`` and ``chaos.png`` there.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fourdvla.experiments.common import (
+    ARMS,
+    Evaluation,
+    Recording,
+    ResultsFolder,
+    Training,
+    evaluate_run,
+    pooled,
+    record,
+    train_run,
+)
+
+
+@dataclass(frozen=True)
+class ChaosProtocol:
+    """The experiment, fixed before it runs. ``levels`` are rotation magnitudes in degrees."""
+
+    recording: Recording = field(default_factory=Recording)
+    training: Training = field(default_factory=Training)
+    evaluation: Evaluation = field(default_factory=Evaluation)
+    levels: tuple[float, ...] = (0.0, 15.0, 30.0, 90.0)
+    translation_m: float = 0.5
+    arms: tuple[str, ...] = tuple(ARMS)
+    seeds: tuple[int, ...] = (0, 1, 2)
+
+    @classmethod
+    def quick(cls) -> ChaosProtocol:
+        """A smoke run of a few minutes: two trajectories from two views, levels 0 and 90, one
+        seed, a few training steps, one short episode per view."""
+        return cls(
+            recording=Recording(init_states=(0, 1), pool=(0, 60), views_per_trajectory=1),
+            training=Training(steps=4, batch_size=8, checkpoint_every=2),
+            evaluation=Evaluation(init_states=(40,), max_steps=8),
+            levels=(0.0, 90.0),
+            seeds=(0,),
+        )
+
+
+def run_name(arm: str, level: int, seed: int) -> str:
+    return f"{arm}_level{level}_seed{seed}"
+
+
+def run_chaos(
+    protocol: ChaosProtocol,
+    out: str | Path,
+    results: str | Path,
+    workers: int = 2,
+    progress: bool = True,
+) -> dict:
+    """Run every (arm, level, seed) not yet in ``results`` (recordings, runs and evaluations go
+    under ``out``; ``workers`` simulator processes); then summarise all of them."""
+    out = Path(out)
+    folder = ResultsFolder(results, protocol, "chaos")
+    runs = [
+        (arm, level, seed)
+        for seed in protocol.seeds
+        for level in range(len(protocol.levels))
+        for arm in protocol.arms
+    ]
+    todo = [r for r in runs if folder.load(run_name(*r)) is None]
+    if todo:
+        record(protocol.recording, out / "episodes", workers, progress)
+    for arm, level, seed in todo:
+        name = run_name(arm, level, seed)
+        degrees = protocol.levels[level]
+        recipe = protocol.training.recipe(
+            protocol.recording, arm, seed, degrees, protocol.translation_m
+        )
+        train_s = train_run(recipe, out / "episodes", out / "runs" / name, progress)
+        counts = evaluate_run(
+            out / "runs" / name,
+            out / "eval" / name,
+            protocol.recording.pool,
+            protocol.recording,
+            protocol.evaluation,
+            workers,
+            progress,
+        )
+        folder.save(
+            name,
+            {"arm": arm, "level": level, "rotation_deg": degrees, "seed": seed, "train_s": train_s}
+            | counts,
+        )
+        if progress:
+            print(f"{name}: {counts['successes']}/{counts['episodes']}")
+    return summarise(protocol, folder)
+
+
+def summarise(protocol: ChaosProtocol, folder: ResultsFolder) -> dict:
+    """Pool each (arm, level) over seeds; write summary.json, table.md and chaos.png."""
+    cells = {}
+    for arm in protocol.arms:
+        for level in range(len(protocol.levels)):
+            found = [folder.load(run_name(arm, level, s)) for s in protocol.seeds]
+            results = [r for r in found if r is not None]
+            if results:
+                cells[f"{arm}/{level}"] = {
+                    "arm": arm,
+                    "level": level,
+                    "rotation_deg": protocol.levels[level],
+                    **pooled(results),
+                }
+    summary = {
+        "experiment": "chaos",
+        "protocol_id": folder.id,
+        "complete": len(cells) == len(protocol.arms) * len(protocol.levels)
+        and all(c["seeds"] == len(protocol.seeds) for c in cells.values()),
+        "cells": cells,
+    }
+    folder.root.mkdir(parents=True, exist_ok=True)
+    (folder.root / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (folder.root / "table.md").write_text(table(protocol, cells))
+    plot(protocol, cells, folder.root / "chaos.png")
+    return summary
+
+
+def table(protocol: ChaosProtocol, cells: dict) -> str:
+    lines = [
+        "| level (z rotation) | arm | success | 95% interval | seeds: mean ± sd | views: sd |",
+        "|---|---|---|---|---|---|",
+    ]
+    for level, degrees in enumerate(protocol.levels):
+        for arm in protocol.arms:
+            c = cells.get(f"{arm}/{level}")
+            if c is None:
+                lines.append(f"| {level} (±{degrees:g}°) | {arm} | not run | | | |")
+                continue
+            lines.append(
+                f"| {level} (±{degrees:g}°) | {arm} | {c['successes']}/{c['episodes']} = "
+                f"{c['pc_success']:.0f}% | {c['ci95'][0]:.0f}-{c['ci95'][1]:.0f}% | "
+                f"{c['seed_mean']:.0f} ± {c['seed_std']:.0f} ({c['seeds']} seeds) | "
+                f"{c['view_std']:.0f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def plot(protocol: ChaosProtocol, cells: dict, path: Path) -> None:
+    """Success against chaos level for both arms: pooled rate with its 95% interval, and each
+    view's rate as faint points (the paper's figure shows the spread over viewpoints)."""
+    import matplotlib  # the sim extra
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for i, arm in enumerate(protocol.arms):
+        found = [(lvl, cells.get(f"{arm}/{lvl}")) for lvl in range(len(protocol.levels))]
+        found = [(lvl, c) for lvl, c in found if c is not None]
+        if not found:
+            continue
+        x = [lvl + (i - 0.5) * 0.08 for lvl, _ in found]
+        rate = [c["pc_success"] for _, c in found]
+        err = [
+            [r - c["ci95"][0] for r, (_, c) in zip(rate, found, strict=True)],
+            [c["ci95"][1] - r for r, (_, c) in zip(rate, found, strict=True)],
+        ]
+        label = "RGB-D, spatial tokens" if arm == "3d" else "RGB, no spatial embedding"
+        line = ax.errorbar(x, rate, yerr=err, marker="o", capsize=3, label=label)
+        for xi, (_, c) in zip(x, found, strict=True):
+            views = list(c["per_view"].values())
+            ax.scatter([xi] * len(views), views, s=10, alpha=0.35, color=line[0].get_color())
+    ax.set_xticks(range(len(protocol.levels)))
+    ax.set_xticklabels([f"{lvl}\n±{d:g}°" for lvl, d in enumerate(protocol.levels)])
+    ax.set_xlabel("chaos level (z rotation of the robot frame in training)")
+    ax.set_ylabel("closed-loop success (%)")
+    ax.set_ylim(-3, 103)
+    ax.legend(fontsize=8)
+    ax.set_title("Coordinate-system chaos (95% intervals; dots: views)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,260 @@
+"""What the spatial experiments share: the recordings, the two model arms, training and
+evaluating one run, the results files and their statistics.
+
+Both experiments train the tiny model on scripted-expert trajectories of one libero_spatial task
+seen from the MV-Bench rig's training views, each trajectory rendered from a few of those views
+(rendering with software GL is the cost; a sample needs one view), and evaluate closed loop from
+rig views on held-out init states. Every stage resumes: the store keeps recorded episodes, a
+training run continues from its checkpoint, an evaluation skips finished episodes, and a run
+whose results file exists is not run again. Results files are small JSON, one per run, meant to
+be committed as they land so an experiment can finish on another machine.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import binomtest
+
+from fourdvla.data.libero import RecordJob, record_all
+from fourdvla.eval import evaluate_mvbench
+from fourdvla.sim.cameras import TRAIN_AZIMUTHS, view_name
+from fourdvla.train import get_recipe, train
+from fourdvla.train.trainer import check_recipe, latest_checkpoint
+
+SUITE = "libero_spatial"
+ARMS = {"rgb": False, "3d": True}  # arm -> spatial embedding (both read the same RGB-D data)
+PRIMARY = "rig"  # the model's primary view: fed from a rig camera in training and evaluation
+
+
+@dataclass(frozen=True)
+class Recording:
+    """The training trajectories: expert rollouts of ``task`` from ``init_states``, each
+    rendered at ``size`` x ``size`` from ``views_per_trajectory`` of the ``pool`` azimuths
+    (trajectory i from every ``len(pool) // views_per_trajectory``-th view starting at i, so each
+    view sees the same number of trajectories)."""
+
+    task: int = 0
+    init_states: tuple[int, ...] = tuple(range(40))
+    pool: tuple[int, ...] = TRAIN_AZIMUTHS
+    views_per_trajectory: int = 3
+    size: int = 128
+
+    def __post_init__(self):
+        if not 1 <= self.views_per_trajectory <= len(self.pool):
+            raise ValueError(f"views_per_trajectory: must be in 1..{len(self.pool)}")
+        if len(self.pool) % self.views_per_trajectory:
+            raise ValueError("views_per_trajectory: must divide the pool's size")
+
+    def views(self, trajectory: int) -> tuple[int, ...]:
+        step = len(self.pool) // self.views_per_trajectory
+        return self.pool[trajectory % step :: step]
+
+    def jobs(self, store: Path) -> list[RecordJob]:
+        return [
+            RecordJob(
+                SUITE,
+                self.task,
+                state,
+                str(store),
+                cameras=(),
+                rig=self.views(i),
+                height=self.size,
+                width=self.size,
+            )
+            for i, state in enumerate(self.init_states)
+        ]
+
+
+@dataclass(frozen=True)
+class Training:
+    """How each arm is trained: the ``demo-cpu`` recipe on one view, the primary view fed from
+    the pool, for ``steps`` optimizer steps of ``batch_size``."""
+
+    steps: int = 800
+    batch_size: int = 32
+    checkpoint_every: int = 200
+
+    def recipe(self, recording: Recording, arm: str, seed: int, chaos_deg=0.0, chaos_m=0.0):
+        return get_recipe("demo-cpu").override(
+            [
+                f"model.views={PRIMARY}",
+                f"model.spatial={str(ARMS[arm]).lower()}",
+                "view_pool=" + ",".join(view_name(a) for a in recording.pool),
+                f"chaos_rotation_deg={chaos_deg}",
+                f"chaos_translation_m={chaos_m}",
+                f"seed={seed}",
+                f"max_steps={self.steps}",
+                f"batch_size={self.batch_size}",
+                f"checkpoint_every={self.checkpoint_every}",
+            ]
+        )
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Closed loop from rig views, no chaos: ``init_states`` (held out from the recording) from
+    each view, sim seed 0, the suite's step limit unless ``max_steps``, ``execute`` actions of
+    each predicted chunk between predictions."""
+
+    init_states: tuple[int, ...] = (40, 41)
+    max_steps: int = 0
+    execute: int = 4
+
+
+def protocol_id(protocol) -> str:
+    """A short hash of a protocol: results made under another protocol are never mixed in."""
+    text = json.dumps(asdict(protocol), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def machine() -> dict:
+    return {
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+    }
+
+
+def record(recording: Recording, store: Path, workers: int, progress: bool) -> None:
+    rows = record_all(recording.jobs(store), workers=workers, progress=progress)
+    failed = [r for r in rows if r["status"] == "failed"]
+    if failed:
+        raise RuntimeError(f"recording failed: {failed[0]['name']}: {failed[0]['reason']}")
+    dropped = [r["name"] for r in rows if r["status"] == "skipped"]
+    if dropped:  # the expert failed: the arms still share the same data, so go on, but say so
+        print(f"recording: the expert failed {len(dropped)} trajectories, left out: {dropped}")
+
+
+def train_run(recipe, store: Path, run: Path, progress: bool) -> float:
+    """Train (or finish training) one run folder; returns the seconds spent here."""
+    tick = time.perf_counter()
+    check_recipe(run, recipe)
+    if not (run / "model" / "model.safetensors").exists():
+        train(recipe, store, run, resume=latest_checkpoint(run) is not None, progress=progress)
+    return time.perf_counter() - tick
+
+
+def evaluate_run(
+    run: Path,
+    out: Path,
+    azimuths,
+    recording: Recording,
+    evaluation: Evaluation,
+    workers: int,
+    progress: bool,
+) -> dict:
+    """Evaluate one trained run from ``azimuths``; returns its counts per view."""
+    info = evaluate_mvbench(
+        run / "model",
+        out,
+        azimuths=azimuths,
+        tasks=[recording.task],
+        init_states=evaluation.init_states,
+        seeds=(0,),
+        workers=workers,
+        height=recording.size,
+        width=recording.size,
+        hard_reset=False,
+        max_steps=evaluation.max_steps,
+        execute=evaluation.execute,
+        progress=progress,
+    )
+    if not info["overall"]["complete"]:
+        raise RuntimeError(
+            f"evaluation of {run} incomplete: {info['overall']['n_missing']} episodes did not "
+            f"run ({'; '.join(info['overall']['worker_errors']) or 'no error reported'}); "
+            "run the experiment again to finish them"
+        )
+    per_view: dict[str, list[int]] = {}
+    for episode in info["per_episode"]:
+        counts = per_view.setdefault(episode["group"], [0, 0])
+        counts[0] += int(episode["success"])
+        counts[1] += 1
+    return {
+        "successes": sum(k for k, _ in per_view.values()),
+        "episodes": sum(n for _, n in per_view.values()),
+        "per_view": per_view,
+        "eval_s": info["overall"]["eval_s"],
+    }
+
+
+def interval(successes: int, episodes: int) -> tuple[float, float]:
+    """The exact (Clopper-Pearson) 95% binomial interval of a success rate, in percent."""
+    if episodes == 0:
+        return (float("nan"), float("nan"))
+    ci = binomtest(successes, episodes).proportion_ci(confidence_level=0.95, method="exact")
+    return (100 * ci.low, 100 * ci.high)
+
+
+def pooled(results: list[dict]) -> dict:
+    """Success over several runs' episodes: the pooled rate with its interval, and the spread of
+    the per-seed and per-view rates (percent)."""
+    k = sum(r["successes"] for r in results)
+    n = sum(r["episodes"] for r in results)
+    seeds = [100 * r["successes"] / r["episodes"] for r in results if r["episodes"]]
+    views: dict[str, list[int]] = {}
+    for r in results:
+        for view, (vk, vn) in r["per_view"].items():
+            total = views.setdefault(view, [0, 0])
+            total[0] += vk
+            total[1] += vn
+    view_rates = {v: 100 * vk / vn for v, (vk, vn) in sorted(views.items()) if vn}
+    low, high = interval(k, n)
+    return {
+        "successes": k,
+        "episodes": n,
+        "pc_success": 100 * k / n if n else float("nan"),
+        "ci95": [low, high],
+        "seeds": len(results),
+        "seed_mean": float(np.mean(seeds)) if seeds else float("nan"),
+        "seed_std": float(np.std(seeds)) if seeds else float("nan"),
+        "per_view": view_rates,
+        "view_std": float(np.std(list(view_rates.values()))) if view_rates else float("nan"),
+    }
+
+
+class ResultsFolder:
+    """One JSON per finished run under ``root``, all made under one protocol."""
+
+    def __init__(self, root: str | Path, protocol, experiment: str):
+        self.root = Path(root)
+        self.protocol, self.experiment = protocol, experiment
+        self.id = protocol_id(protocol)
+
+    def path(self, run: str) -> Path:
+        return self.root / f"{run}.json"
+
+    def load(self, run: str) -> dict | None:
+        path = self.path(run)
+        if not path.exists():
+            return None
+        result = json.loads(path.read_text())
+        if result.get("protocol_id") != self.id:
+            raise ValueError(
+                f"results: {path} was made under another protocol ({result.get('protocol_id')}, "
+                f"now {self.id}); move it away or use another --results folder"
+            )
+        return result
+
+    def save(self, run: str, result: dict) -> dict:
+        result = {
+            "experiment": self.experiment,
+            "run": run,
+            "protocol_id": self.id,
+            "protocol": asdict(self.protocol),
+            "machine": machine(),
+            **result,
+        }
+        self.root.mkdir(parents=True, exist_ok=True)
+        tmp = self.path(run).with_suffix(".json.partial")
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+        os.replace(tmp, self.path(run))
+        return result

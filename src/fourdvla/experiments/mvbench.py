@@ -1,0 +1,198 @@
+"""``fourdvla experiment mvbench``: MV-Bench in-view and cross-view (the paper's MV-Bench table).
+
+Both arms train on the six training rig views (azimuths 0, 60, 120, 270, 300, 330; each sample's
+primary view one of them) in the robot's own frame, and are tested closed loop from the six
+training views (in-view) and from the six test views 15 or 30 degrees away from the nearest
+training view (cross-view: 15, 45, 75, 105 and 30, 90). The paper's finding: the spatial model
+stays stable on unseen views; the RGB model fluctuates.
+
+The recordings are the chaos experiment's (same ``Recording``), so the two share a store when
+run into one ``--out``. Outputs: one JSON per (arm, seed) run, then ``summary.json``,
+``table.md`` and ``mvbench_polar.png`` in the results folder.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fourdvla.experiments.common import (
+    ARMS,
+    Evaluation,
+    Recording,
+    ResultsFolder,
+    Training,
+    evaluate_run,
+    pooled,
+    record,
+    train_run,
+)
+from fourdvla.sim.cameras import TEST_AZIMUTHS, view_name
+
+
+@dataclass(frozen=True)
+class MVBenchProtocol:
+    """The experiment, fixed before it runs: training views are the recording's pool."""
+
+    recording: Recording = field(default_factory=Recording)
+    training: Training = field(default_factory=Training)
+    evaluation: Evaluation = field(default_factory=lambda: Evaluation(init_states=(40, 41, 42)))
+    cross_views: tuple[int, ...] = tuple(TEST_AZIMUTHS)
+    arms: tuple[str, ...] = tuple(ARMS)
+    seeds: tuple[int, ...] = (0, 1, 2)
+
+    @classmethod
+    def quick(cls) -> MVBenchProtocol:
+        """A smoke run: the chaos quick run's recordings, one seed, one cross view."""
+        return cls(
+            recording=Recording(init_states=(0, 1), pool=(0, 60), views_per_trajectory=1),
+            training=Training(steps=4, batch_size=8, checkpoint_every=2),
+            evaluation=Evaluation(init_states=(40,), max_steps=8),
+            cross_views=(30,),
+            seeds=(0,),
+        )
+
+    @property
+    def views(self) -> tuple[int, ...]:
+        return (*self.recording.pool, *self.cross_views)
+
+
+def run_name(arm: str, seed: int) -> str:
+    return f"{arm}_seed{seed}"
+
+
+def run_mvbench(
+    protocol: MVBenchProtocol,
+    out: str | Path,
+    results: str | Path,
+    workers: int = 2,
+    progress: bool = True,
+) -> dict:
+    """Run every (arm, seed) not yet in ``results``; then summarise all of them."""
+    out = Path(out)
+    folder = ResultsFolder(results, protocol, "mvbench")
+    todo = [
+        (arm, seed)
+        for seed in protocol.seeds
+        for arm in protocol.arms
+        if folder.load(run_name(arm, seed)) is None
+    ]
+    if todo:
+        record(protocol.recording, out / "episodes", workers, progress)
+    for arm, seed in todo:
+        name = run_name(arm, seed)
+        recipe = protocol.training.recipe(protocol.recording, arm, seed)
+        run = out / "runs" / f"{name}_nochaos"
+        train_s = train_run(recipe, out / "episodes", run, progress)
+        counts = evaluate_run(
+            run,
+            out / "eval" / f"mvbench_{name}",
+            protocol.views,
+            protocol.recording,
+            protocol.evaluation,
+            workers,
+            progress,
+        )
+        folder.save(name, {"arm": arm, "seed": seed, "train_s": train_s} | counts)
+        if progress:
+            print(f"{name}: {counts['successes']}/{counts['episodes']}")
+    return summarise(protocol, folder)
+
+
+def _subset(result: dict, azimuths) -> dict:
+    """One run's counts restricted to some views."""
+    names = {view_name(a) for a in azimuths}
+    per_view = {v: c for v, c in result["per_view"].items() if v in names}
+    return {
+        "successes": sum(k for k, _ in per_view.values()),
+        "episodes": sum(n for _, n in per_view.values()),
+        "per_view": per_view,
+    }
+
+
+def summarise(protocol: MVBenchProtocol, folder: ResultsFolder) -> dict:
+    arms = {}
+    for arm in protocol.arms:
+        found = [folder.load(run_name(arm, s)) for s in protocol.seeds]
+        results = [r for r in found if r is not None]
+        if results:
+            arms[arm] = {
+                "in_view": pooled([_subset(r, protocol.recording.pool) for r in results]),
+                "cross_view": pooled([_subset(r, protocol.cross_views) for r in results]),
+            }
+    summary = {
+        "experiment": "mvbench",
+        "protocol_id": folder.id,
+        "complete": len(arms) == len(protocol.arms)
+        and all(a["in_view"]["seeds"] == len(protocol.seeds) for a in arms.values()),
+        "arms": arms,
+    }
+    if {"rgb", "3d"} <= set(arms):
+        summary["cross_view_gap_points"] = (
+            arms["3d"]["cross_view"]["pc_success"] - arms["rgb"]["cross_view"]["pc_success"]
+        )
+    folder.root.mkdir(parents=True, exist_ok=True)
+    (folder.root / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (folder.root / "table.md").write_text(table(protocol, arms))
+    polar(protocol, arms, folder.root / "mvbench_polar.png")
+    return summary
+
+
+def _cell(rates: dict, azimuth: int) -> str:
+    rate = rates.get(view_name(azimuth))
+    return "-" if rate is None else f"{rate:.0f}"
+
+
+def _average(cells: dict) -> str:
+    return f"**{cells['pc_success']:.0f}** ({cells['ci95'][0]:.0f}-{cells['ci95'][1]:.0f})"
+
+
+def table(protocol: MVBenchProtocol, arms: dict) -> str:
+    """The paper's layout: success per training view and per test view, with averages (and
+    their 95% intervals)."""
+    pool, cross = protocol.recording.pool, protocol.cross_views
+    head = [f"{a}°" for a in pool] + ["in-view"] + [f"{a}° (Δ{TEST_AZIMUTHS[a]})" for a in cross]
+    lines = ["| arm | " + " | ".join(head) + " | cross-view |", "|---" * (len(head) + 2) + "|"]
+    for arm, cells in arms.items():
+        rates = {**cells["in_view"]["per_view"], **cells["cross_view"]["per_view"]}
+        row = [_cell(rates, a) for a in pool] + [_average(cells["in_view"])]
+        row += [_cell(rates, a) for a in cross] + [_average(cells["cross_view"])]
+        lines.append(f"| {arm} | " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def polar(protocol: MVBenchProtocol, arms: dict, path: Path) -> None:
+    """Success (%) by azimuth for both arms; training views filled, test views hollow."""
+    import matplotlib  # the sim extra
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(5.5, 5.5))
+    ax = fig.add_subplot(projection="polar")
+    for arm, cells in arms.items():
+        rates = {**cells["in_view"]["per_view"], **cells["cross_view"]["per_view"]}
+        views = sorted(protocol.views)
+        theta = [np.deg2rad(a) for a in views if view_name(a) in rates]
+        r = [rates[view_name(a)] for a in views if view_name(a) in rates]
+        label = "RGB-D, spatial tokens" if arm == "3d" else "RGB, no spatial embedding"
+        (line,) = ax.plot([*theta, theta[0]], [*r, r[0]], label=label, alpha=0.8)
+        for a in views:
+            if view_name(a) in rates:
+                filled = a in protocol.recording.pool
+                ax.scatter(
+                    np.deg2rad(a),
+                    rates[view_name(a)],
+                    s=40,
+                    color=line.get_color(),
+                    facecolors=line.get_color() if filled else "none",
+                )
+    ax.set_ylim(0, 100)
+    ax.set_title("MV-Bench success (%) by azimuth\n(filled: training views; hollow: test views)")
+    ax.legend(loc="lower left", bbox_to_anchor=(-0.1, -0.15), fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

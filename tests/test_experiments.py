@@ -1,0 +1,86 @@
+"""The spatial experiments end to end in their quick form: record, train both arms, evaluate
+closed loop, results per run, summary, table and plot; a second run skips what is done."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+from scipy.stats import beta
+
+pytest.importorskip("libero.libero", reason="needs the sim extra")
+
+from fourdvla.experiments import ChaosProtocol, MVBenchProtocol, run_chaos, run_mvbench
+from fourdvla.experiments.common import ResultsFolder, interval, pooled
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    root = tmp_path_factory.mktemp("experiments")
+    out, results = root / "out", root / "chaos"
+    command = [sys.executable, "-m", "fourdvla.cli", "experiment", "chaos", "--quick"]
+    command += ["--out", str(out), "--results", str(results), "--workers", "0"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return root, done.stdout
+
+
+def test_chaos_quick_writes_a_result_per_run_and_a_summary(quick):
+    root, stdout = quick
+    results = root / "chaos"
+    protocol = ChaosProtocol.quick()
+    names = {f"{arm}_level{lvl}_seed0" for arm in ("rgb", "3d") for lvl in (0, 1)}
+    assert {p.stem for p in results.glob("*_seed0.json")} == names
+    run = json.loads((results / "3d_level1_seed0.json").read_text())
+    assert run["rotation_deg"] == 90.0 and run["arm"] == "3d" and run["episodes"] == 2
+    assert set(run["per_view"]) == {"mv_000", "mv_060"}
+    assert run["protocol_id"] == ResultsFolder(results, protocol, "chaos").id
+    summary = json.loads((results / "summary.json").read_text())
+    assert summary["complete"] and set(summary["cells"]) == {"rgb/0", "3d/0", "rgb/1", "3d/1"}
+    assert (results / "chaos.png").stat().st_size > 0
+    assert "| 1 (±90°) | 3d |" in stdout and "(complete)" in stdout
+    # The runs trained the recipe's arms: the same data, the spatial embedding only in 3d.
+    recipe = json.loads((root / "out" / "runs" / "rgb_level1_seed0" / "recipe.json").read_text())
+    assert recipe["model"]["spatial"] is False and recipe["chaos_rotation_deg"] == 90.0
+    assert recipe["view_pool"] == ["mv_000", "mv_060"]
+
+
+def test_a_second_run_skips_finished_runs_and_refuses_another_protocol(quick):
+    root, _ = quick
+    results = root / "chaos"
+    before = {p.name: p.stat().st_mtime_ns for p in results.glob("*_seed0.json")}
+    run_chaos(ChaosProtocol.quick(), root / "out", results, workers=0, progress=False)
+    assert before == {p.name: p.stat().st_mtime_ns for p in results.glob("*_seed0.json")}
+    other = ChaosProtocol(recording=ChaosProtocol.quick().recording, seeds=(0,))
+    with pytest.raises(ValueError, match="another protocol"):
+        run_chaos(other, root / "out", results, workers=0, progress=False)
+
+
+def test_mvbench_quick_evaluates_training_and_test_views(quick):
+    root, _ = quick
+    results = root / "mvbench"
+    summary = run_mvbench(MVBenchProtocol.quick(), root / "out", results, workers=0, progress=False)
+    assert summary["complete"] and set(summary["arms"]) == {"rgb", "3d"}
+    for arm in ("rgb", "3d"):
+        cells = summary["arms"][arm]
+        assert set(cells["in_view"]["per_view"]) == {"mv_000", "mv_060"}
+        assert set(cells["cross_view"]["per_view"]) == {"mv_030"}
+    assert "cross_view_gap_points" in summary
+    assert (results / "mvbench_polar.png").stat().st_size > 0
+    assert "| 3d |" in (results / "table.md").read_text()
+
+
+def test_pooled_statistics_against_a_direct_computation():
+    runs = [
+        {"successes": 3, "episodes": 6, "per_view": {"a": [1, 3], "b": [2, 3]}},
+        {"successes": 6, "episodes": 6, "per_view": {"a": [3, 3], "b": [3, 3]}},
+    ]
+    cell = pooled(runs)
+    assert (cell["successes"], cell["episodes"]) == (9, 12) and cell["pc_success"] == 75.0
+    assert cell["seed_mean"] == 75.0 and cell["seed_std"] == 25.0
+    assert cell["per_view"] == {"a": pytest.approx(200 / 3), "b": pytest.approx(250 / 3)}
+    assert cell["view_std"] == pytest.approx(25 / 3)
+    # Clopper-Pearson: the beta quantiles; with no success the upper end is 1 - 0.025^(1/n).
+    low, high = beta.ppf(0.025, 9, 4), beta.ppf(0.975, 10, 3)
+    assert cell["ci95"] == pytest.approx([100 * low, 100 * high], abs=1e-6)
+    assert interval(0, 10) == pytest.approx((0.0, 100 * (1 - 0.025**0.1)), abs=1e-6)
