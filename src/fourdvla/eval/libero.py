@@ -53,15 +53,9 @@ def evaluate_libero(
     camera_map = tuple((v, v) for v in config.views)
     jobs = [EvalJob(suite, t, i, s, camera_map) for s in seeds for t in tasks for i in init_states]
     settings = EvalSettings(
-        str(checkpoint),
-        str(out),
-        height,
-        width,
-        hard_reset,
-        max_steps,
-        check_execute(execute, config.chunk),
+        str(checkpoint), str(out), height, width, hard_reset, max_steps, execute
     )
-    return _run(jobs, settings, workers, progress)
+    return _run(jobs, settings, config, workers, progress)
 
 
 def evaluate_mvbench(
@@ -95,17 +89,11 @@ def evaluate_mvbench(
             for t in tasks
             for i in init_states
         ]
+    extra = {"benchmark": "MV-Bench", "azimuths": azimuths}
     settings = EvalSettings(
-        str(checkpoint),
-        str(out),
-        height,
-        width,
-        hard_reset,
-        max_steps,
-        check_execute(execute, config.chunk),
-        extra={"benchmark": "MV-Bench", "azimuths": azimuths},
+        str(checkpoint), str(out), height, width, hard_reset, max_steps, execute, extra=extra
     )
-    info = _run(jobs, settings, workers, progress)
+    info = _run(jobs, settings, config, workers, progress)
     overall = info["overall"]
     overall["in_view_pc_success"] = mean_success(view_success(info, TRAIN_AZIMUTHS))
     overall["cross_view_pc_success"] = mean_success(view_success(info, tuple(TEST_AZIMUTHS)))
@@ -123,7 +111,10 @@ def _checkpoint_config(checkpoint) -> FourDVLAConfig:
     return FourDVLAConfig.load(path / "config.json")
 
 
-def _run(jobs, settings: EvalSettings, workers: int, progress: bool) -> dict:
+def _run(jobs, settings: EvalSettings, config: FourDVLAConfig, workers: int, progress: bool):
+    """Run the jobs and write eval_info.json; an ``execute`` the model cannot do is refused
+    before any worker starts."""
+    check_execute(settings.execute, config.chunk)
     tick = time.perf_counter()
     records, worker_errors = run_jobs(jobs, settings, workers, progress)
     finished = {r["key"] for r in records}
