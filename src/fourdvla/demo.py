@@ -26,7 +26,7 @@ from fourdvla.data.store import EpisodeStore
 from fourdvla.eval import evaluate_libero
 from fourdvla.policy import check_execute
 from fourdvla.train import get_recipe, train
-from fourdvla.train.trainer import latest_checkpoint
+from fourdvla.train.trainer import check_recipe, latest_checkpoint
 
 
 @dataclass(frozen=True)
@@ -76,21 +76,6 @@ def loss_plot(metrics: Path, path: Path) -> None:
     plt.close(fig)
 
 
-def _check_recipe(run: Path, recipe) -> None:
-    """Refuse a run folder trained (or being trained) with another recipe: its model would be
-    reused, or its training resumed under the new recipe."""
-    path = run / "recipe.json"
-    if not path.exists():
-        return
-    stored = json.loads(path.read_text())
-    wanted = json.loads(json.dumps(recipe.to_dict()))  # tuples as JSON lists, like the file
-    differ = [f"{k} {stored.get(k)!r} (now {v!r})" for k, v in wanted.items() if stored.get(k) != v]
-    if differ:
-        raise ValueError(
-            f"out: {run} was trained with another recipe: {', '.join(differ)}; use another --out"
-        )
-
-
 def _check_recordings(store: Path, size: int) -> None:
     """Refuse recordings of another image size: the record stage would keep them by name."""
     if not (store / "store.json").exists():
@@ -109,7 +94,7 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     check_execute(settings.execute, recipe.model_config().chunk)  # before recording or training
     out = Path(settings.out)
     run = out / ("run" if settings.spatial else "run_no_spatial")
-    _check_recipe(run, recipe)  # before recording: a refused run should cost nothing
+    check_recipe(run, recipe)  # before recording: a refused run should cost nothing
     _check_recordings(out / "episodes", settings.size)
 
     report = out / "report"
