@@ -144,9 +144,9 @@ def run(
             arrived.append(result)
             if on_row is not None:
                 on_row(result)
-            bar.update()
             if postfix is not None:
-                bar.set_postfix(postfix(arrived))
+                bar.set_postfix(postfix(arrived), refresh=False)  # drawn by the update
+            bar.update()
 
         def fail(index: int, reason: str) -> None:
             emit(index, row("failed", reason, **describe(jobs[index])))
