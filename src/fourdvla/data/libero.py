@@ -61,20 +61,30 @@ def libero_episode(env, states, actions, steps, success: bool, **metadata) -> Ep
             "action_units": "LIBERO OSC_POSE controller units",
             "action_rotation": "rotvec",  # OSC_POSE's rotation delta is an axis-angle vector
             "image_orientation": "vertical flip of MuJoCo's render (geometrically correct)",
+            "antialias": env.antialias,  # rendered with multisampling (LiberoEnv.antialias)
             **metadata,
         },
         extras={"states": np.asarray(states), "model_xml": np.bytes_(env.model_xml())},
     )
 
 
-def _simulator(resources: Resources, suite, task, cameras, rig, height, width):
+def _simulator(resources: Resources, suite, task, cameras, rig, height, width, antialias=True):
     """The worker's simulator for these cameras, kept while they stay the same. It resets in
     place (``hard_reset=False``): recording and re-rendering set every state themselves."""
-    key = (suite, task, tuple(cameras), tuple(rig), height, width)
+    key = (suite, task, tuple(cameras), tuple(rig), height, width, antialias)
     return resources.get(
         "env",
         key,
-        lambda: rig_env(suite, task, cameras, rig, height=height, width=width, hard_reset=False),
+        lambda: rig_env(
+            suite,
+            task,
+            cameras,
+            rig,
+            height=height,
+            width=width,
+            hard_reset=False,
+            antialias=antialias,
+        ),
     )
 
 
@@ -90,6 +100,7 @@ class RecordJob:
         out: the episode store's folder (created if needed).
         cameras: camera names to render; rig: MV-Bench azimuths to add as cameras ``mv_<az>``.
         height / width: image size in pixels.
+        antialias: render with multisampling (False: the fast render mode, ``LiberoEnv``).
         actions: (T, 7) project actions to replay instead of running the expert.
         keep_failed: also store expert rollouts that fail the task (dropped by default).
     """
@@ -102,6 +113,7 @@ class RecordJob:
     rig: tuple[int, ...] = ()
     height: int = 128
     width: int = 128
+    antialias: bool = True
     seed: int = 0
     actions: np.ndarray | None = field(default=None, compare=False)
     keep_failed: bool = False
@@ -122,7 +134,9 @@ def record(job: RecordJob, resources: Resources | None = None) -> dict:
     store = resources.get("store", job.out, lambda: EpisodeStore(job.out, create=True))
     if job.name in store:
         return row("present", name=job.name)
-    env = _simulator(resources, job.suite, job.task, job.cameras, job.rig, job.height, job.width)
+    env = _simulator(
+        resources, job.suite, job.task, job.cameras, job.rig, job.height, job.width, job.antialias
+    )
     episode = rollout(env, job.init_state, job.seed, job.actions)
     steps = len(episode.actions)
     if not episode.success and job.actions is None and not job.keep_failed:

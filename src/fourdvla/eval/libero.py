@@ -44,16 +44,18 @@ def evaluate_libero(
     hard_reset: bool = True,
     max_steps: int = 0,
     execute: int = 1,
+    antialias: bool = True,
     progress: bool = True,
 ) -> dict:
     """Evaluate a checkpoint on LIBERO; writes eval_info.json and returns it. ``execute``: actions
-    of each predicted chunk run before the next prediction (``EvalSettings.execute``)."""
+    of each predicted chunk run before the next prediction (``EvalSettings.execute``);
+    ``antialias``: the render mode (``LiberoEnv``), as the training data was rendered."""
     config = _checkpoint_config(checkpoint)
     tasks = list(range(len(suite_tasks(suite)))) if tasks is None else list(tasks)
     camera_map = tuple((v, v) for v in config.views)
     jobs = [EvalJob(suite, t, i, s, camera_map) for s in seeds for t in tasks for i in init_states]
     settings = EvalSettings(
-        str(checkpoint), str(out), height, width, hard_reset, max_steps, execute
+        str(checkpoint), str(out), height, width, hard_reset, max_steps, execute, antialias
     )
     return _run(jobs, settings, config, workers, progress)
 
@@ -71,6 +73,7 @@ def evaluate_mvbench(
     hard_reset: bool = True,
     max_steps: int = 0,
     execute: int = 1,
+    antialias: bool = True,
     progress: bool = True,
 ) -> dict:
     """MV-Bench: libero_spatial seen from the rig. The model's primary view is fed the rig view
@@ -91,7 +94,15 @@ def evaluate_mvbench(
         ]
     extra = {"benchmark": "MV-Bench", "azimuths": azimuths}
     settings = EvalSettings(
-        str(checkpoint), str(out), height, width, hard_reset, max_steps, execute, extra=extra
+        str(checkpoint),
+        str(out),
+        height,
+        width,
+        hard_reset,
+        max_steps,
+        execute,
+        antialias,
+        extra=extra,
     )
     info = _run(jobs, settings, config, workers, progress)
     overall = info["overall"]

@@ -141,6 +141,7 @@ def protocol(settings: EvalSettings, jobs: Sequence[EvalJob]) -> dict:
         "180-degree rotation of OpenVLA / openpi / LeRobot)",
         "renderer": renderer(),  # the workers choose the same (or inherit this process's)
         "resolution": [settings.height, settings.width],
+        "antialias": settings.antialias,
         "chunk_execution": f"first {settings.execute} action(s) of each prediction, then re-plan",
         "checkpoint": str(settings.checkpoint),
         "checkpoint_sha256": checkpoint_hash(settings.checkpoint),

@@ -46,6 +46,7 @@ class EvalSettings:
     # Actions of each predicted chunk executed before the next prediction (ACT-style open loop;
     # the frames in between still enter the policy's window). 1 re-plans every step.
     execute: int = 1
+    antialias: bool = True  # the render mode (LiberoEnv.antialias)
     videos_per_task: int = 1
     device: str = "cpu"
     extra: dict = field(default_factory=dict)
@@ -76,6 +77,7 @@ def settings_fingerprint(settings: EvalSettings) -> dict:
         "max_steps": settings.max_steps,
         "execute": settings.execute,
         "hard_reset": settings.hard_reset,
+        "antialias": settings.antialias,
     }
 
 
@@ -131,6 +133,7 @@ def _evaluate(item: tuple[EvalJob, str | None], resources: Resources, settings: 
                 height=settings.height,
                 width=settings.width,
                 hard_reset=settings.hard_reset,
+                antialias=settings.antialias,
             ),
         )
         record = run_episode(env, policy, job, settings.max_steps, video and Path(video))

@@ -39,13 +39,15 @@ class Recording:
     """The training trajectories: expert rollouts of ``task`` from ``init_states``, each
     rendered at ``size`` x ``size`` from ``views_per_trajectory`` of the ``pool`` azimuths
     (trajectory i from every ``len(pool) // views_per_trajectory``-th view starting at i, so each
-    view sees the same number of trajectories)."""
+    view sees the same number of trajectories). ``antialias`` False is the fast render mode
+    (``LiberoEnv``), used for the evaluations too."""
 
     task: int = 0
     init_states: tuple[int, ...] = tuple(range(40))
     pool: tuple[int, ...] = TRAIN_AZIMUTHS
     views_per_trajectory: int = 3
     size: int = 128
+    antialias: bool = False
 
     def __post_init__(self):
         if not 1 <= self.views_per_trajectory <= len(self.pool):
@@ -68,6 +70,7 @@ class Recording:
                 rig=self.views(i),
                 height=self.size,
                 width=self.size,
+                antialias=self.antialias,
             )
             for i, state in enumerate(self.init_states)
         ]
@@ -165,6 +168,7 @@ def evaluate_run(
         hard_reset=False,
         max_steps=evaluation.max_steps,
         execute=evaluation.execute,
+        antialias=recording.antialias,
         progress=progress,
     )
     if not info["overall"]["complete"]:

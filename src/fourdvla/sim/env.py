@@ -174,6 +174,9 @@ class LiberoEnv:
         hard_reset: rebuild the simulation at every reset (the evaluation protocol; about 3.7 s)
             instead of resetting in place (0.02 s; ``set_init_state`` overwrites the full state,
             so trajectories are identical).
+        antialias: render with MuJoCo's default 4x multisampling (LIBERO's look); False renders
+            without it, about 3x faster on software GL (the fast mode the spatial experiments
+            record and evaluate with: train and test must render alike).
     """
 
     def __init__(
@@ -185,6 +188,7 @@ class LiberoEnv:
         height: int = 128,
         width: int = 128,
         hard_reset: bool = True,
+        antialias: bool = True,
     ):
         robosuite, benchmark, get_libero_path, task_mapping, bddl_utils = _libero()
         if suite not in MAX_STEPS:
@@ -208,6 +212,7 @@ class LiberoEnv:
         self.cameras = tuple(cameras)
         self.extra_cameras = tuple(extra_cameras)
         self.height, self.width = height, width
+        self.antialias = antialias
 
         problem = bddl_utils.get_problem_info(self.bddl_file)["problem_name"]
         env_class = task_mapping[problem]
@@ -265,6 +270,8 @@ class LiberoEnv:
 
         if name not in self.cameras:
             raise ValueError(f"camera: {name!r} was not requested (have {list(self.cameras)})")
+        if not self.antialias:
+            self._without_multisampling()
         rgb, buffer = self.sim.render(
             camera_name=name, width=self.width, height=self.height, depth=True
         )
@@ -279,6 +286,18 @@ class LiberoEnv:
             "K": K,
             "cam_to_base": np.linalg.inv(self.base_pose()) @ cam_to_world,
         }
+
+    def _without_multisampling(self) -> None:
+        """Render without MuJoCo's 4x multisampling: with software GL the resolve of the
+        multisampled buffer is most of a render's cost (about 3x faster without; edges are not
+        smoothed, and depth at an edge is one surface's, not a blend). A hard reset rebuilds the
+        model with its default, so this is checked at every render."""
+        quality = self.sim.model._model.vis.quality
+        if quality.offsamples:
+            quality.offsamples = 0
+            context = self.sim._render_context_offscreen
+            context.con.free()
+            context._set_mujoco_context_and_buffers()  # robosuite's: buffers from the model
 
     def eef_position(self) -> np.ndarray:
         """The end effector's grip site in the robot base frame (metres)."""
