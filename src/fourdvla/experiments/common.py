@@ -81,7 +81,7 @@ class Training:
     """How each arm is trained: the ``demo-cpu`` recipe on one view, the primary view fed from
     the pool, for ``steps`` optimizer steps of ``batch_size``."""
 
-    steps: int = 800
+    steps: int = 1000
     batch_size: int = 32
     checkpoint_every: int = 200
 
@@ -107,7 +107,7 @@ class Evaluation:
     each view, sim seed 0, the suite's step limit unless ``max_steps``, ``execute`` actions of
     each predicted chunk between predictions."""
 
-    init_states: tuple[int, ...] = (40, 41)
+    init_states: tuple[int, ...] = (40, 41, 42)
     max_steps: int = 0
     execute: int = 4
 

@@ -39,7 +39,7 @@ class MVBenchProtocol:
 
     recording: Recording = field(default_factory=Recording)
     training: Training = field(default_factory=Training)
-    evaluation: Evaluation = field(default_factory=lambda: Evaluation(init_states=(40, 41, 42)))
+    evaluation: Evaluation = field(default_factory=Evaluation)
     cross_views: tuple[int, ...] = tuple(TEST_AZIMUTHS)
     arms: tuple[str, ...] = tuple(ARMS)
     seeds: tuple[int, ...] = (0, 1, 2)
