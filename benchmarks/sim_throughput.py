@@ -4,7 +4,9 @@ worker processes, side by side in one run.
 Each worker builds its own ``LiberoEnv`` (libero_spatial task 0; cameras agentview,
 robot0_eye_in_hand and the MV-Bench view mv_090, in that order), resets, waits for the others,
 then takes ``--steps`` steps with a small random action, rendering RGB-D for its cameras at every
-step. Throughput = all workers' steps / the slowest worker's time.
+step. Throughput = all workers' steps / the slowest worker's time. Then, on one worker, the fast
+render mode (``LiberoEnv(antialias=False)``, no multisampling) against the default, the two
+taking turns camera count by camera count.
 
     python benchmarks/sim_throughput.py                 # 128 x 128, 40 steps per worker
     python benchmarks/sim_throughput.py --size 224 --out benchmarks/results/sim_throughput.json
@@ -26,7 +28,7 @@ from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG
 CAMERAS = ("agentview", "robot0_eye_in_hand", "mv_090")
 
 
-def worker(cameras: int, size: int, steps: int, barrier, results) -> None:
+def worker(cameras: int, size: int, steps: int, barrier, results, antialias=True) -> None:
     names = CAMERAS[:cameras]
     extra = LIBERO_TABLETOP_RIG.cameras([90]) if "mv_090" in names else []
     env = LiberoEnv(
@@ -37,6 +39,7 @@ def worker(cameras: int, size: int, steps: int, barrier, results) -> None:
         height=size,
         width=size,
         hard_reset=False,
+        antialias=antialias,
     )
     env.reset(0, render=bool(names))
     rng = np.random.default_rng(0)
@@ -49,11 +52,11 @@ def worker(cameras: int, size: int, steps: int, barrier, results) -> None:
     env.close()
 
 
-def measure(cameras: int, workers: int, size: int, steps: int) -> dict:
+def measure(cameras: int, workers: int, size: int, steps: int, antialias: bool = True) -> dict:
     context = mp.get_context("spawn")  # each process makes its own EGL context
     barrier, results = context.Barrier(workers), context.Queue()
     procs = [
-        context.Process(target=worker, args=(cameras, size, steps, barrier, results))
+        context.Process(target=worker, args=(cameras, size, steps, barrier, results, antialias))
         for _ in range(workers)
     ]
     for p in procs:
@@ -64,6 +67,7 @@ def measure(cameras: int, workers: int, size: int, steps: int) -> dict:
     return {
         "cameras": cameras,
         "workers": workers,
+        "antialias": antialias,
         "steps_per_s": workers * steps / max(times),
         "ms_per_step_per_worker": 1e3 * sum(times) / (workers * steps),
     }
@@ -96,6 +100,19 @@ def main() -> None:
         print(
             f"{cameras:>7} | {one['steps_per_s']:>9.1f} steps/s | {two['steps_per_s']:>9.1f} "
             f"steps/s | {two['steps_per_s'] / one['steps_per_s']:>5.2f}x"
+        )
+
+    print("\nrender mode, 1 worker: default (4x multisampling) vs fast (antialias=False)")
+    print(f"{'cameras':>7} | {'default':>16} | {'fast':>16} | {'fast / default':>14}")
+    for cameras in (1, 2, 3):
+        default = measure(cameras, 1, args.size, args.steps)  # again, right before the fast one
+        fast = measure(cameras, 1, args.size, args.steps, antialias=False)
+        rows += [{**default, "pair": "render"}, {**fast, "pair": "render"}]
+        print(
+            f"{cameras:>7} | {default['steps_per_s']:>9.1f} steps/s | "
+            f"{fast['steps_per_s']:>9.1f} steps/s | "
+            f"{fast['steps_per_s'] / default['steps_per_s']:>13.2f}x",
+            flush=True,
         )
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

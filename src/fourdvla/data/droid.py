@@ -44,7 +44,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fourdvla.data.droid_recordings import DroidError, depth_array, stereo_frames
+from fourdvla.data.shards import plan_shards, run_sharded
 from fourdvla.data.stereo import StereoMatcher, stereo_depth
+from fourdvla.data.store import Episode
 from fourdvla.data.trajectory import Preprocessing, Selection, Trajectory, select
 from fourdvla.geometry import resize_rgbd, rigidity_error
 
@@ -279,8 +281,6 @@ def baseline(raw: RawEpisode, serial: str, entry: dict) -> float:
 
 def convert_episode(folder: str | Path, config: DroidConversion, calibration: Calibration):
     """One raw episode -> (Episode, Selection). Raises DroidError with the reason to skip it."""
-    from fourdvla.data.store import Episode
-
     raw = read_raw_episode(folder)
     if config.successes_only and raw.success is False:
         raise DroidError("a failed demonstration (successes only, as the paper pretrains)")
@@ -427,8 +427,6 @@ def convert_droid(
     """Convert the raw episodes under ``root`` into a sharded dataset at ``out``
     (``fourdvla.data.shards``). Returns the conversion report."""
     from dataclasses import asdict
-
-    from fourdvla.data.shards import plan_shards, run_sharded
 
     if calibration is not None:
         Calibration(calibration)  # fail now on a bad folder, not in every worker

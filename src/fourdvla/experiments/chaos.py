@@ -25,11 +25,10 @@ from fourdvla.experiments.common import (
     Evaluation,
     Recording,
     ResultsFolder,
+    Run,
     Training,
-    evaluate_run,
     pooled,
-    record,
-    train_run,
+    run_all,
 )
 
 
@@ -71,40 +70,19 @@ def run_chaos(
 ) -> dict:
     """Run every (arm, level, seed) not yet in ``results`` (recordings, runs and evaluations go
     under ``out``; ``workers`` simulator processes); then summarise all of them."""
-    out = Path(out)
     folder = ResultsFolder(results, protocol, "chaos")
-    runs = [
-        (arm, level, seed)
-        for seed in protocol.seeds
-        for level in range(len(protocol.levels))
-        for arm in protocol.arms
-    ]
-    todo = [r for r in runs if folder.load(run_name(*r)) is None]
-    if todo:
-        record(protocol.recording, out / "episodes", workers, progress)
-    for arm, level, seed in todo:
-        name = run_name(arm, level, seed)
-        degrees = protocol.levels[level]
-        recipe = protocol.training.recipe(
-            protocol.recording, arm, seed, degrees, protocol.translation_m
-        )
-        train_s = train_run(recipe, out / "episodes", out / "runs" / name, progress)
-        counts = evaluate_run(
-            out / "runs" / name,
-            out / "eval" / name,
-            protocol.recording.pool,
-            protocol.recording,
-            protocol.evaluation,
-            workers,
-            progress,
-        )
-        folder.save(
-            name,
-            {"arm": arm, "level": level, "rotation_deg": degrees, "seed": seed, "train_s": train_s}
-            | counts,
-        )
-        if progress:
-            print(f"{name}: {counts['successes']}/{counts['episodes']}")
+    runs = []
+    for seed in protocol.seeds:  # seed-major: a part-run covers every level
+        for level, degrees in enumerate(protocol.levels):
+            for arm in protocol.arms:
+                name = run_name(arm, level, seed)
+                recipe = protocol.training.recipe(
+                    protocol.recording, arm, seed, degrees, protocol.translation_m
+                )
+                facts = {"arm": arm, "level": level, "rotation_deg": degrees, "seed": seed}
+                pool = protocol.recording.pool
+                runs.append(Run(name, recipe, pool, facts, train_dir=name, eval_dir=name))
+    run_all(runs, folder, protocol.recording, protocol.evaluation, Path(out), workers, progress)
     return summarise(protocol, folder)
 
 

@@ -26,7 +26,7 @@ from scipy.stats import binomtest
 from fourdvla.data.libero import RecordJob, record_all
 from fourdvla.eval import evaluate_mvbench
 from fourdvla.sim.cameras import TRAIN_AZIMUTHS, view_name
-from fourdvla.train import get_recipe, train
+from fourdvla.train import Recipe, get_recipe, train
 from fourdvla.train.trainer import check_recipe, latest_checkpoint
 
 SUITE = "libero_spatial"
@@ -124,6 +124,48 @@ def machine() -> dict:
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
     }
+
+
+@dataclass(frozen=True)
+class Run:
+    """One model of an experiment: trained with ``recipe`` in ``out/runs/<train_dir>``, evaluated
+    from ``azimuths`` in ``out/eval/<eval_dir>``; ``facts`` go into its results file."""
+
+    name: str
+    recipe: Recipe
+    azimuths: tuple[int, ...]
+    facts: dict
+    train_dir: str
+    eval_dir: str
+
+
+def run_all(
+    runs: list[Run],
+    folder: ResultsFolder,
+    recording: Recording,
+    evaluation: Evaluation,
+    out: Path,
+    workers: int,
+    progress: bool,
+) -> None:
+    """Record (once), train and evaluate every run whose results file is not there yet."""
+    todo = [r for r in runs if folder.load(r.name) is None]
+    if todo:
+        record(recording, out / "episodes", workers, progress)
+    for run in todo:
+        train_s = train_run(run.recipe, out / "episodes", out / "runs" / run.train_dir, progress)
+        counts = evaluate_run(
+            out / "runs" / run.train_dir,
+            out / "eval" / run.eval_dir,
+            run.azimuths,
+            recording,
+            evaluation,
+            workers,
+            progress,
+        )
+        folder.save(run.name, {**run.facts, "train_s": train_s} | counts)
+        if progress:
+            print(f"{run.name}: {counts['successes']}/{counts['episodes']}")
 
 
 def record(recording: Recording, store: Path, workers: int, progress: bool) -> None:

@@ -24,11 +24,10 @@ from fourdvla.experiments.common import (
     Evaluation,
     Recording,
     ResultsFolder,
+    Run,
     Training,
-    evaluate_run,
     pooled,
-    record,
-    train_run,
+    run_all,
 )
 from fourdvla.sim.cameras import TEST_AZIMUTHS, view_name
 
@@ -72,33 +71,20 @@ def run_mvbench(
     progress: bool = True,
 ) -> dict:
     """Run every (arm, seed) not yet in ``results``; then summarise all of them."""
-    out = Path(out)
     folder = ResultsFolder(results, protocol, "mvbench")
-    todo = [
-        (arm, seed)
+    runs = [
+        Run(
+            run_name(arm, seed),
+            protocol.training.recipe(protocol.recording, arm, seed),
+            protocol.views,
+            {"arm": arm, "seed": seed},
+            train_dir=f"{run_name(arm, seed)}_nochaos",
+            eval_dir=f"mvbench_{run_name(arm, seed)}",
+        )
         for seed in protocol.seeds
         for arm in protocol.arms
-        if folder.load(run_name(arm, seed)) is None
     ]
-    if todo:
-        record(protocol.recording, out / "episodes", workers, progress)
-    for arm, seed in todo:
-        name = run_name(arm, seed)
-        recipe = protocol.training.recipe(protocol.recording, arm, seed)
-        run = out / "runs" / f"{name}_nochaos"
-        train_s = train_run(recipe, out / "episodes", run, progress)
-        counts = evaluate_run(
-            run,
-            out / "eval" / f"mvbench_{name}",
-            protocol.views,
-            protocol.recording,
-            protocol.evaluation,
-            workers,
-            progress,
-        )
-        folder.save(name, {"arm": arm, "seed": seed, "train_s": train_s} | counts)
-        if progress:
-            print(f"{name}: {counts['successes']}/{counts['episodes']}")
+    run_all(runs, folder, protocol.recording, protocol.evaluation, Path(out), workers, progress)
     return summarise(protocol, folder)
 
 
