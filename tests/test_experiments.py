@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+from safetensors.torch import load_file
 from scipy.stats import beta
 
 pytest.importorskip("libero.libero", reason="needs the sim extra")
@@ -59,13 +60,23 @@ def test_a_second_run_skips_finished_runs_and_refuses_another_protocol(quick):
 def test_mvbench_quick_evaluates_training_and_test_views(quick):
     root, _ = quick
     results = root / "mvbench"
-    summary = run_mvbench(MVBenchProtocol.quick(), root / "out", results, workers=0, progress=False)
-    assert summary["complete"] and set(summary["arms"]) == {"rgb", "3d"}
-    for arm in ("rgb", "3d"):
+    summary = run_mvbench(
+        MVBenchProtocol.quick(), root / "out", results, workers=0, progress=False, ablate=True
+    )
+    assert summary["complete"] and set(summary["arms"]) == {"rgb", "3d", "3d-ablated"}
+    for arm in ("rgb", "3d", "3d-ablated"):
         cells = summary["arms"][arm]
         assert set(cells["in_view"]["per_view"]) == {"mv_000", "mv_060"}
         assert set(cells["cross_view"]["per_view"]) == {"mv_030"}
     assert "cross_view_gap_points" in summary
+    # The ablation is the 3d model without its embedding's weights, tested on the same views.
+    ablated = root / "out" / "runs" / "3d_seed0_nochaos" / "model_no_spatial"
+    config = json.loads((ablated / "config.json").read_text())
+    assert config["spatial"] is False
+    assert not any(
+        k.startswith("spatial_embedding") for k in load_file(ablated / "model.safetensors")
+    )
+    assert json.loads((results / "3d-ablated_seed0.json").read_text())["arm"] == "3d-ablated"
     assert (results / "mvbench_polar.png").stat().st_size > 0
     assert "| 3d |" in (results / "table.md").read_text()
 

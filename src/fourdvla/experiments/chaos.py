@@ -21,7 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fourdvla.experiments.common import (
+    ABLATED,
     ARMS,
+    LABELS,
     Evaluation,
     Recording,
     ResultsFolder,
@@ -29,6 +31,7 @@ from fourdvla.experiments.common import (
     Training,
     pooled,
     run_all,
+    shown_arms,
 )
 
 
@@ -67,6 +70,7 @@ def run_chaos(
     results: str | Path,
     workers: int = 2,
     progress: bool = True,
+    ablate: bool = False,
 ) -> dict:
     """Run every (arm, level, seed) not yet in ``results`` (recordings, runs and evaluations go
     under ``out``; ``workers`` simulator processes); then summarise all of them."""
@@ -82,14 +86,15 @@ def run_chaos(
                 facts = {"arm": arm, "level": level, "rotation_deg": degrees, "seed": seed}
                 pool = protocol.recording.pool
                 runs.append(Run(name, recipe, pool, facts, train_dir=name, eval_dir=name))
-    run_all(runs, folder, protocol.recording, protocol.evaluation, Path(out), workers, progress)
+    evaluation = protocol.evaluation
+    run_all(runs, folder, protocol.recording, evaluation, Path(out), workers, progress, ablate)
     return summarise(protocol, folder)
 
 
 def summarise(protocol: ChaosProtocol, folder: ResultsFolder) -> dict:
     """Pool each (arm, level) over seeds; write summary.json, table.md and chaos.png."""
     cells = {}
-    for arm in protocol.arms:
+    for arm in (*protocol.arms, ABLATED):
         for level in range(len(protocol.levels)):
             found = [folder.load(run_name(arm, level, s)) for s in protocol.seeds]
             results = [r for r in found if r is not None]
@@ -103,8 +108,11 @@ def summarise(protocol: ChaosProtocol, folder: ResultsFolder) -> dict:
     summary = {
         "experiment": "chaos",
         "protocol_id": folder.id,
-        "complete": len(cells) == len(protocol.arms) * len(protocol.levels)
-        and all(c["seeds"] == len(protocol.seeds) for c in cells.values()),
+        "complete": all(
+            cells.get(f"{arm}/{level}", {}).get("seeds") == len(protocol.seeds)
+            for arm in protocol.arms
+            for level in range(len(protocol.levels))
+        ),
         "cells": cells,
     }
     folder.root.mkdir(parents=True, exist_ok=True)
@@ -120,7 +128,7 @@ def table(protocol: ChaosProtocol, cells: dict) -> str:
         "|---|---|---|---|---|---|",
     ]
     for level, degrees in enumerate(protocol.levels):
-        for arm in protocol.arms:
+        for arm in shown_arms(protocol.arms, cells):
             c = cells.get(f"{arm}/{level}")
             if c is None:
                 lines.append(f"| {level} (±{degrees:g}°) | {arm} | not run | | | |")
@@ -143,19 +151,19 @@ def plot(protocol: ChaosProtocol, cells: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    for i, arm in enumerate(protocol.arms):
+    arms = shown_arms(protocol.arms, cells)
+    for i, arm in enumerate(arms):
         found = [(lvl, cells.get(f"{arm}/{lvl}")) for lvl in range(len(protocol.levels))]
         found = [(lvl, c) for lvl, c in found if c is not None]
         if not found:
             continue
-        x = [lvl + (i - 0.5) * 0.08 for lvl, _ in found]
+        x = [lvl + (i - (len(arms) - 1) / 2) * 0.08 for lvl, _ in found]
         rate = [c["pc_success"] for _, c in found]
         err = [
             [r - c["ci95"][0] for r, (_, c) in zip(rate, found, strict=True)],
             [c["ci95"][1] - r for r, (_, c) in zip(rate, found, strict=True)],
         ]
-        label = "RGB-D, spatial tokens" if arm == "3d" else "RGB, no spatial embedding"
-        line = ax.errorbar(x, rate, yerr=err, marker="o", capsize=3, label=label)
+        line = ax.errorbar(x, rate, yerr=err, marker="o", capsize=3, label=LABELS[arm])
         for xi, (_, c) in zip(x, found, strict=True):
             views = list(c["per_view"].values())
             ax.scatter([xi] * len(views), views, s=10, alpha=0.35, color=line[0].get_color())

@@ -25,6 +25,7 @@ from scipy.stats import binomtest
 
 from fourdvla.data.libero import RecordJob, record_all
 from fourdvla.eval import evaluate_mvbench
+from fourdvla.model import FourDVLA
 from fourdvla.sim.cameras import TRAIN_AZIMUTHS, view_name
 from fourdvla.train import Recipe, get_recipe, train
 from fourdvla.train.trainer import check_recipe, latest_checkpoint
@@ -129,7 +130,9 @@ def machine() -> dict:
 @dataclass(frozen=True)
 class Run:
     """One model of an experiment: trained with ``recipe`` in ``out/runs/<train_dir>``, evaluated
-    from ``azimuths`` in ``out/eval/<eval_dir>``; ``facts`` go into its results file."""
+    from ``azimuths`` in ``out/eval/<eval_dir>``; ``facts`` go into its results file. A run of the
+    spatial arm also has an ``ablated`` results name: the same model tested with its spatial
+    embedding removed (does the model use the 3D input at all?)."""
 
     name: str
     recipe: Recipe
@@ -137,6 +140,32 @@ class Run:
     facts: dict
     train_dir: str
     eval_dir: str
+
+    @property
+    def ablated(self) -> str | None:
+        return f"{ABLATED}_{self.name.split('_', 1)[1]}" if self.recipe.model["spatial"] else None
+
+
+ABLATED = "3d-ablated"  # the 3d arm's models tested without their spatial embedding
+LABELS = {
+    "rgb": "RGB, no spatial embedding",
+    "3d": "RGB-D, spatial tokens",
+    ABLATED: "RGB-D model, embedding removed at test",
+}
+
+
+def shown_arms(arms, cells: dict) -> tuple[str, ...]:
+    """The protocol's arms, and the ablation when any of its results exist."""
+    ablated = any(key.split("/")[0] == ABLATED for key in cells)
+    return (*arms, ABLATED) if ablated else tuple(arms)
+
+
+def without_spatial_embedding(model: Path) -> Path:
+    """A copy of a checkpoint with its spatial embedding removed (the test-time ablation)."""
+    path = model.parent / "model_no_spatial"
+    if not (path / "model.safetensors").exists():
+        FourDVLA.from_pretrained(model, spatial=False).save_pretrained(path)
+    return path
 
 
 def run_all(
@@ -147,15 +176,17 @@ def run_all(
     out: Path,
     workers: int,
     progress: bool,
+    ablate: bool = False,
 ) -> None:
-    """Record (once), train and evaluate every run whose results file is not there yet."""
+    """Record (once), train and evaluate every run whose results file is not there yet; with
+    ``ablate``, also test each spatial run's model without its embedding."""
     todo = [r for r in runs if folder.load(r.name) is None]
     if todo:
         record(recording, out / "episodes", workers, progress)
     for run in todo:
         train_s = train_run(run.recipe, out / "episodes", out / "runs" / run.train_dir, progress)
         counts = evaluate_run(
-            out / "runs" / run.train_dir,
+            out / "runs" / run.train_dir / "model",
             out / "eval" / run.eval_dir,
             run.azimuths,
             recording,
@@ -166,6 +197,20 @@ def run_all(
         folder.save(run.name, {**run.facts, "train_s": train_s} | counts)
         if progress:
             print(f"{run.name}: {counts['successes']}/{counts['episodes']}")
+    for run in runs if ablate else ():
+        if run.ablated is None or folder.load(run.ablated) is not None:
+            continue
+        model = out / "runs" / run.train_dir / "model"
+        counts = evaluate_run(
+            without_spatial_embedding(model),
+            out / "eval" / f"{run.eval_dir}_no_spatial",
+            run.azimuths,
+            recording,
+            evaluation,
+            workers,
+            progress,
+        )
+        folder.save(run.ablated, {**run.facts, "arm": ABLATED} | counts)
 
 
 def record(recording: Recording, store: Path, workers: int, progress: bool) -> None:
@@ -188,7 +233,7 @@ def train_run(recipe, store: Path, run: Path, progress: bool) -> float:
 
 
 def evaluate_run(
-    run: Path,
+    checkpoint: Path,
     out: Path,
     azimuths,
     recording: Recording,
@@ -196,9 +241,9 @@ def evaluate_run(
     workers: int,
     progress: bool,
 ) -> dict:
-    """Evaluate one trained run from ``azimuths``; returns its counts per view."""
+    """Evaluate a checkpoint from ``azimuths``; returns its counts per view."""
     info = evaluate_mvbench(
-        run / "model",
+        checkpoint,
         out,
         azimuths=azimuths,
         tasks=[recording.task],
@@ -215,8 +260,8 @@ def evaluate_run(
     )
     if not info["overall"]["complete"]:
         raise RuntimeError(
-            f"evaluation of {run} incomplete: {info['overall']['n_missing']} episodes did not "
-            f"run ({'; '.join(info['overall']['worker_errors']) or 'no error reported'}); "
+            f"evaluation of {checkpoint} incomplete: {info['overall']['n_missing']} episodes did "
+            f"not run ({'; '.join(info['overall']['worker_errors']) or 'no error reported'}); "
             "run the experiment again to finish them"
         )
     per_view: dict[str, list[int]] = {}

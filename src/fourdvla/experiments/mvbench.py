@@ -20,7 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from fourdvla.experiments.common import (
+    ABLATED,
     ARMS,
+    LABELS,
     Evaluation,
     Recording,
     ResultsFolder,
@@ -69,6 +71,7 @@ def run_mvbench(
     results: str | Path,
     workers: int = 2,
     progress: bool = True,
+    ablate: bool = False,
 ) -> dict:
     """Run every (arm, seed) not yet in ``results``; then summarise all of them."""
     folder = ResultsFolder(results, protocol, "mvbench")
@@ -84,7 +87,8 @@ def run_mvbench(
         for seed in protocol.seeds
         for arm in protocol.arms
     ]
-    run_all(runs, folder, protocol.recording, protocol.evaluation, Path(out), workers, progress)
+    evaluation = protocol.evaluation
+    run_all(runs, folder, protocol.recording, evaluation, Path(out), workers, progress, ablate)
     return summarise(protocol, folder)
 
 
@@ -101,7 +105,7 @@ def _subset(result: dict, azimuths) -> dict:
 
 def summarise(protocol: MVBenchProtocol, folder: ResultsFolder) -> dict:
     arms = {}
-    for arm in protocol.arms:
+    for arm in (*protocol.arms, ABLATED):
         found = [folder.load(run_name(arm, s)) for s in protocol.seeds]
         results = [r for r in found if r is not None]
         if results:
@@ -112,8 +116,10 @@ def summarise(protocol: MVBenchProtocol, folder: ResultsFolder) -> dict:
     summary = {
         "experiment": "mvbench",
         "protocol_id": folder.id,
-        "complete": len(arms) == len(protocol.arms)
-        and all(a["in_view"]["seeds"] == len(protocol.seeds) for a in arms.values()),
+        "complete": all(
+            arms.get(arm, {}).get("in_view", {}).get("seeds") == len(protocol.seeds)
+            for arm in protocol.arms
+        ),
         "arms": arms,
     }
     if {"rgb", "3d"} <= set(arms):
@@ -164,8 +170,7 @@ def polar(protocol: MVBenchProtocol, arms: dict, path: Path) -> None:
         views = sorted(protocol.views)
         theta = [np.deg2rad(a) for a in views if view_name(a) in rates]
         r = [rates[view_name(a)] for a in views if view_name(a) in rates]
-        label = "RGB-D, spatial tokens" if arm == "3d" else "RGB, no spatial embedding"
-        (line,) = ax.plot([*theta, theta[0]], [*r, r[0]], label=label, alpha=0.8)
+        (line,) = ax.plot([*theta, theta[0]], [*r, r[0]], label=LABELS[arm], alpha=0.8)
         for a in views:
             if view_name(a) in rates:
                 filled = a in protocol.recording.pool
