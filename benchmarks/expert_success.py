@@ -46,7 +46,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out")
     args = parser.parse_args()
-    from fourdvla.cli import parse_indices
+    from fourdvla.cli.args import parse_indices
 
     tasks, states = parse_indices(args.tasks), parse_indices(args.states)
     tick = time.perf_counter()

@@ -1,9 +1,12 @@
+import argparse
+import importlib
 import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
-from fourdvla.cli import main
+from fourdvla.cli import build_parser, experiments, main
 
 
 def test_smoke_run_prints_actions_and_timings(tmp_path, capsys):
@@ -63,3 +66,48 @@ def test_console_entry_point_is_installed():
     assert exe, "the fourdvla command is not installed"
     result = subprocess.run([exe, "--help"], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and "smoke" in result.stdout
+
+
+def handlers(parser: argparse.ArgumentParser):
+    """Every (command, handler) pair under ``parser``, subcommands included."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                if sub.get_default("handler"):
+                    yield name, sub.get_default("handler")
+                yield from handlers(sub)
+
+
+def test_every_command_names_a_handler_that_exists():
+    found = dict(handlers(build_parser()))
+    assert len(found) == 13
+    for command, handler in found.items():
+        module, _, function = handler.partition(":")
+        run = getattr(importlib.import_module(f"fourdvla.cli.{module}"), function, None)
+        assert callable(run), f"{command}: no handler {handler}"
+
+
+def test_help_does_not_wait_for_torch():
+    # The handlers' modules (and with them the library and torch) load only when a command runs.
+    check = "import sys; from fourdvla.cli import build_parser; build_parser().format_help(); "
+    check += "assert 'torch' not in sys.modules, 'torch imported'"
+    result = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+
+
+def test_experiment_runs_the_named_protocol_into_its_folders(tmp_path, monkeypatch, capsys):
+    calls = []
+
+    def run(protocol, out, results, workers, ablate):
+        calls.append((protocol, out, workers, ablate))
+        Path(results).mkdir()
+        (Path(results) / "table.md").write_text("| arm | success |\n")
+        return {"complete": False}
+
+    monkeypatch.setattr(experiments, "run_mvbench", run)
+    results = tmp_path / "results"
+    assert main(["experiment", "mvbench", "--quick", "--results", str(results), "--ablate"]) == 0
+    assert calls == [
+        (experiments.MVBenchProtocol.quick(), "outputs/experiments/spatial-quick", 2, True)
+    ]
+    assert capsys.readouterr().out == f"| arm | success |\nresults: {results} (incomplete)\n"

@@ -17,6 +17,7 @@ ALLOWED = {
     "policy": {"model", "normalize", "observation", "sampling"},
     "sim": {"geometry"},
     "synthetic": {"geometry"},
+    "smoke": {"model", "policy", "synthetic"},
     "data": {"geometry", "jobs", "model", "normalize", "observation", "sampling", "sim"},
     "synthetic_droid": {"data", "geometry", "sim"},
     "train": {"data", "model"},

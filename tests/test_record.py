@@ -6,7 +6,8 @@ import pytest
 
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
-from fourdvla.cli import build_parser, record_jobs, record_summary
+from fourdvla.cli import build_parser
+from fourdvla.cli.sim import record_jobs, record_summary
 from fourdvla.data.libero import RecordJob, record, record_all
 from fourdvla.data.store import EpisodeStore
 from fourdvla.jobs import row

@@ -1,4 +1,4 @@
-"""What an evaluation reports: ``eval_info.json`` and MV-Bench's table and polar plot.
+"""What an evaluation reports: ``eval_info.json``, the success tables and MV-Bench's polar plot.
 
 ``eval_info.json`` uses the field names of LeRobot's ``lerobot-eval`` (``per_task``,
 ``per_group``, ``overall`` with ``pc_success``, ``n_episodes``, ``eval_s``, ``video_paths``), adds
@@ -148,6 +148,28 @@ def protocol(settings: EvalSettings, jobs: Sequence[EvalJob]) -> dict:
         "packages": package_versions(),
         **settings.extra,
     }
+
+
+def task_table(info: dict) -> str:
+    """One line per task of ``eval_info.json``: its success (%) and the mean +- std over seeds."""
+    lines = [f"{'group':<16} {'task':>4} {'success %':>10} {'seeds mean +- std':>20}"]
+    for task in info["per_task"]:
+        m = task["metrics"]
+        lines.append(
+            f"{task['task_group']:<16} {task['task_id']:>4} {m['pc_success']:>10.1f} "
+            f"{m['pc_success_mean']:>12.1f} +- {m['pc_success_std']:.1f}"
+        )
+    return "\n".join(lines)
+
+
+def overall_summary(info: dict) -> str:
+    """The overall success of ``eval_info.json``, over seeds, and its crashed episodes."""
+    o = info["overall"]
+    return (
+        f"overall: {o['pc_success']:.1f}% of {o['n_episodes']} episodes "
+        f"({o['pc_success_mean']:.1f} +- {o['pc_success_std']:.1f} over seeds); "
+        f"{len(o['errors'])} crashed"
+    )
 
 
 def view_success(info: dict, azimuths: Sequence[int]) -> list[float | None]:

@@ -1,14 +1,17 @@
-"""The MV-Bench rig's views in the live scene: how much of the workspace each sees, and a contact
-sheet of them all (``fourdvla sim rig``). The rig itself is plain data in
+"""The MV-Bench rig's views in the live scene: how much of the workspace each sees, a contact
+sheet of them all and the report of ``fourdvla sim rig``. The rig itself is plain data in
 ``fourdvla.sim.cameras``.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from fourdvla.geometry import project
 from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG, TEST_AZIMUTHS, TRAIN_AZIMUTHS
+from fourdvla.sim.env import rig_env
 
 WORKSPACE_MARGIN = 0.05  # metres around the movable objects' footprint
 
@@ -75,3 +78,35 @@ def contact_sheet(env, path, azimuths=None, axis_length: float = 0.15) -> dict[s
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return visibility
+
+
+def _role(azimuth: int) -> str:
+    """MV-Bench role: train, or test with its offset from the nearest training view."""
+    return f"test (+{TEST_AZIMUTHS[azimuth]} deg)" if azimuth in TEST_AZIMUTHS else "train"
+
+
+def rig_report(suite: str, task: int, init_state: int, size: int, path) -> list[dict]:
+    """Every rig view of ``suite``'s ``task`` at ``init_state``, rendered at ``size`` x ``size``:
+    the contact sheet goes to ``path`` (PNG), and each view's azimuth, role, pose, field of view
+    and workspace visibility are returned."""
+    azimuths = sorted({*TRAIN_AZIMUTHS, *TEST_AZIMUTHS})
+    specs = LIBERO_TABLETOP_RIG.cameras(azimuths)
+    env = rig_env(suite, task, cameras=(), rig=azimuths, height=size, width=size, hard_reset=False)
+    try:
+        env.reset(init_state, render=False)
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        visibility = contact_sheet(env, path)
+    finally:
+        env.close()
+    return [
+        {
+            "name": spec.name,
+            "azimuth_deg": azimuth,
+            "role": _role(azimuth),
+            "position": list(spec.position),
+            "target": list(spec.target),
+            "fovy_deg": spec.fovy,
+            "workspace_visible": visibility[spec.name],
+        }
+        for spec, azimuth in zip(specs, azimuths, strict=True)
+    ]

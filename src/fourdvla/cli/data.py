@@ -1,0 +1,148 @@
+"""``fourdvla data info | libero-render | droid | rgb-only | verify``: episode stores and the
+conversions into them."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from fourdvla.cli.args import names, recording
+from fourdvla.data import lerobot_v3, rlds
+from fourdvla.data.droid import DroidConversion, convert_droid
+from fourdvla.data.libero import convert
+from fourdvla.data.shards import is_sharded, read_manifest, verify
+from fourdvla.data.store import EpisodeStore
+from fourdvla.data.trajectory import Preprocessing
+
+ACTION_NAMES = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
+
+
+def info_command(args: argparse.Namespace) -> int:
+    """Summarise an episode store (or a sharded dataset's manifest)."""
+    if is_sharded(args.path):
+        manifest = read_manifest(args.path)
+        summary = {k: manifest[k] for k in ("complete", "episodes", "steps", "bytes")}
+        summary["shards"] = len(manifest["shards"])
+        summary["incomplete_shards"] = sum(not s["complete"] for s in manifest["shards"])
+        if args.json:
+            print(json.dumps(summary, indent=2))
+            return 0
+        print(
+            f"sharded dataset {args.path}: {summary['episodes']} episodes, {summary['steps']} "
+            f"steps in {summary['shards']} shards ({summary['incomplete_shards']} incomplete), "
+            f"{summary['bytes'] / 1e6:.1f} MB on disk"
+        )
+        return 0
+    info = EpisodeStore(args.path).info()
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    _print_store(info)
+    return 0
+
+
+def _print_store(info: dict) -> None:
+    print(
+        f"store {info['root']}: {info['episodes']} episodes, {info['steps']} steps, "
+        f"{info['bytes'] / 1e6:.1f} MB on disk"
+    )
+    for camera, sizes in info["cameras"].items():
+        print(f"  camera {camera}: " + ", ".join(f"{h}x{w}" for h, w in sizes))
+    if "actions" in info:
+        print(f"  {'action':<8} {'min':>9} {'q01':>9} {'q99':>9} {'max':>9}")
+        a = info["actions"]
+        for i, name in enumerate(ACTION_NAMES):
+            print(
+                f"  {name:<8} {a['min'][i]:>9.4f} {a['q01'][i]:>9.4f} {a['q99'][i]:>9.4f} "
+                f"{a['max'][i]:>9.4f}"
+            )
+
+
+def libero_render_command(args: argparse.Namespace) -> int:
+    """Re-render LIBERO demo files with depth and calibration into an episode store."""
+    paths = []
+    for item in args.files:
+        p = Path(item)
+        if not p.exists():
+            raise ValueError(f"files: {p} does not exist")
+        paths += sorted(p.glob("*.hdf5")) if p.is_dir() else [p]
+    if not paths:
+        raise ValueError("files: no LIBERO demo files given")
+    report = convert(paths, args.out, workers=args.workers, **recording(args))
+    print(
+        f"written {report['written']} episodes, {report['present']} already present, "
+        f"dropped {report['dropped']} demos; removed {report['noops_removed']} no-op steps"
+    )
+    for reason, count in report["drop_reasons"].items():
+        print(f"  dropped {count}: {reason}")
+    (Path(args.out) / "libero_render_report.json").write_text(json.dumps(report, indent=2))
+    return 0 if report["written"] or report["present"] else 1  # nothing usable came out
+
+
+def _preprocessing(args: argparse.Namespace) -> Preprocessing:
+    size = None if args.size == "native" else tuple(int(v) for v in args.size.split("x"))[::-1]
+    return Preprocessing(
+        image_size=size,
+        remove_stationary=not args.keep_stationary,
+        max_actions=args.max_actions or None,
+        downsample_to=args.downsample_to or None,
+    )
+
+
+def droid_command(args: argparse.Namespace) -> int:
+    """Convert DROID's raw release (stereo -> depth, calibration) into a sharded dataset."""
+    config = DroidConversion(
+        preprocessing=_preprocessing(args),
+        cameras=names(args.cameras),
+        depth=args.depth,
+        successes_only=not args.include_failures,
+    )
+    report = convert_droid(
+        args.root,
+        args.out,
+        config,
+        calibration=args.calibration,
+        workers=args.workers,
+        episodes_per_shard=args.episodes_per_shard,
+        limit=args.limit,
+    )
+    print(
+        f"written {report['written']} episodes, {report['present']} already present, "
+        f"skipped {report['skipped']}; removed {report['stationary_removed']} stationary frames "
+        f"and {report['downsampled_away']} by downsampling"
+    )
+    for reason, count in sorted(report["reasons"].items(), key=lambda kv: -kv[1]):
+        print(f"  skipped {count}: {reason}")
+    print(f"report: {args.out}/conversion_report.json, manifest: {args.out}/manifest.json")
+    return 0 if report["complete"] else 1
+
+
+def rgb_only_command(args: argparse.Namespace) -> int:
+    """Convert an RGB-only release (LeRobotDataset v3 or RLDS) with depth missing."""
+    if args.format == "lerobot":
+        report = lerobot_v3.convert_lerobot_v3(args.path, args.out, _preprocessing(args))
+    else:
+        report = rlds.convert_rlds(
+            [args.path], args.out, _preprocessing(args), successes_only=not args.include_failures
+        )
+    print(
+        f"written {report['written']} episodes, {report['present']} already present, "
+        f"skipped {report['skipped']}"
+    )
+    for reason, count in report["reasons"].items():
+        print(f"  skipped {count}: {reason}")
+    return 0
+
+
+def verify_command(args: argparse.Namespace) -> int:
+    """Recompute a sharded dataset's checksums."""
+    problems = verify(args.path)
+    manifest = read_manifest(args.path)
+    for problem in problems:
+        print(problem)
+    print(
+        f"{manifest['episodes']} episodes in {len(manifest['shards'])} shards: "
+        + ("all checksums match" if not problems else f"{len(problems)} problems")
+    )
+    return 1 if problems else 0

@@ -1,0 +1,51 @@
+"""``fourdvla eval libero | mvbench``: closed-loop evaluation of a checkpoint."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from fourdvla.cli.args import parse_indices, rig_azimuths
+from fourdvla.eval import evaluate_libero, evaluate_mvbench
+from fourdvla.eval.report import azimuth_table, overall_summary, task_table
+
+
+def eval_command(args: argparse.Namespace) -> int:
+    """Closed-loop evaluation of a checkpoint in LIBERO or MV-Bench."""
+    info = _evaluate(args)
+    print(task_table(info))
+    print(f"{overall_summary(info)}; {args.out}/eval_info.json")
+    if args.benchmark == "mvbench":
+        print(azimuth_table(info))
+    overall = info["overall"]
+    if not overall["complete"]:
+        print(
+            f"incomplete: {overall['n_missing']} episodes did not run; the same command runs them",
+            file=sys.stderr,
+        )
+        for error in overall["worker_errors"]:
+            print(f"  {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> dict:
+    common = {
+        "init_states": parse_indices(args.init_states),
+        "seeds": parse_indices(args.seeds),
+        "workers": args.workers,
+        "height": args.size,
+        "width": args.size,
+        "hard_reset": not args.soft_reset,
+        "max_steps": args.max_steps,
+        "execute": args.execute,
+        "tasks": parse_indices(args.tasks) if args.tasks else None,
+    }
+    if args.benchmark == "libero":
+        if args.views:
+            raise ValueError("views: MV-Bench azimuths; `eval libero` uses the model's own views")
+        return evaluate_libero(args.checkpoint, args.out, suite=args.suite, **common)
+    if args.suite != "libero_spatial":
+        raise ValueError("suite: MV-Bench is libero_spatial seen from the rig")
+    azimuths = rig_azimuths(args.views) if args.views else None
+    return evaluate_mvbench(args.checkpoint, args.out, azimuths=azimuths, **common)

@@ -1,0 +1,264 @@
+"""What each command accepts: the argument parser, one function per command group. Each command
+names its handler as ``"module:function"`` in ``fourdvla.cli``; ``main`` imports it to run."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fourdvla", description="The ``fourdvla`` command line.")
+    commands = parser.add_subparsers(dest="command", required=True)
+    add_smoke(commands)
+    add_sim(commands)
+    add_data(commands)
+    add_train(commands)
+    add_eval(commands)
+    add_experiments(commands)
+    add_serve(commands)
+    return parser
+
+
+def _command(commands, name: str, handler: str, **kwargs) -> argparse.ArgumentParser:
+    parser = commands.add_parser(name, **kwargs)
+    parser.set_defaults(handler=handler)
+    return parser
+
+
+def add_smoke(commands) -> None:
+    smoke = _command(
+        commands,
+        "smoke",
+        "smoke:smoke_command",
+        help="run the policy end to end on synthetic RGB-D and print actions and timings",
+    )
+    smoke.add_argument("--preset", default="tiny", help="model preset (default: tiny)")
+    smoke.add_argument("--steps", type=int, default=12)
+    smoke.add_argument("--views", default="agentview,wrist", help="comma-separated camera names")
+    smoke.add_argument("--window", type=int, default=20, help="temporal window n")
+    smoke.add_argument("--num-frames", type=int, default=6, help="frames kept k, current included")
+    smoke.add_argument("--height", type=int, default=240)
+    smoke.add_argument("--width", type=int, default=320)
+    smoke.add_argument("--dtype", choices=("bfloat16", "float32"), default="float32")
+    smoke.add_argument("--json", help="also write the results to this JSON file")
+
+
+def add_sim(commands) -> None:
+    sim = commands.add_parser("sim", help="LIBERO with calibrated RGB-D (needs the sim extra)")
+    sim_commands = sim.add_subparsers(dest="sim_command", required=True)
+    rig = _command(
+        sim_commands, "rig", "sim:rig_command", help="contact sheet of the MV-Bench camera rig"
+    )
+    rig.add_argument("--suite", default="libero_spatial")
+    rig.add_argument("--task", type=int, default=0)
+    rig.add_argument("--init-state", type=int, default=0)
+    rig.add_argument("--size", type=int, default=192, help="image height = width, pixels")
+    rig.add_argument("--out", default="outputs/mvbench_rig.png")
+
+    rec = _command(
+        sim_commands, "record", "sim:record_command", help="record expert or replayed episodes"
+    )
+    rec.add_argument("--suite", default="libero_spatial")
+    rec.add_argument("--tasks", default="0-9", help="task indices, e.g. 0-9 or 0,3")
+    rec.add_argument("--init-states", default="0-49", help="init state indices, e.g. 0-49")
+    rec.add_argument("--cameras", default="agentview,robot0_eye_in_hand")
+    rec.add_argument(
+        "--rig",
+        default="none",
+        help="MV-Bench views to add: none, train, test, all or azimuths like 0,15",
+    )
+    rec.add_argument("--height", type=int, default=128)
+    rec.add_argument("--width", type=int, default=128)
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--workers", type=int, default=1)
+    rec.add_argument("--replay", help="episode store whose episodes' actions to replay")
+    rec.add_argument(
+        "--keep-failed", action="store_true", help="also store expert rollouts that fail the task"
+    )
+    rec.add_argument("--out", default="outputs/episodes", help="episode store to write into")
+
+
+def add_data(commands) -> None:
+    data = commands.add_parser("data", help="episode stores and conversions")
+    data_commands = data.add_subparsers(dest="data_command", required=True)
+    info = _command(data_commands, "info", "data:info_command", help="summarise an episode store")
+    info.add_argument("path")
+    info.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+    render = _command(
+        data_commands,
+        "libero-render",
+        "data:libero_render_command",
+        help="re-render LIBERO demo HDF5 files with RGB-D and calibration",
+    )
+    render.add_argument("files", nargs="+", help="demo .hdf5 files or folders of them")
+    render.add_argument("--out", required=True, help="episode store to write into")
+    render.add_argument("--cameras", default="agentview,robot0_eye_in_hand")
+    render.add_argument(
+        "--rig", default="none", help="MV-Bench views to add: none, train, test, all or azimuths"
+    )
+    render.add_argument("--height", type=int, default=128)
+    render.add_argument("--width", type=int, default=128)
+    render.add_argument("--workers", type=int, default=1)
+    render.add_argument(
+        "--keep-failed", action="store_true", help="keep demos whose replay fails the task"
+    )
+    _add_droid(data_commands)
+    _add_rgb_only(data_commands)
+    ver = _command(
+        data_commands, "verify", "data:verify_command", help="check a sharded dataset's checksums"
+    )
+    ver.add_argument("path")
+
+
+def _add_droid(data_commands) -> None:
+    droid = _command(
+        data_commands,
+        "droid",
+        "data:droid_command",
+        help="convert DROID's raw release: stereo depth, calibration, preprocessing",
+    )
+    droid.add_argument("root", help="the raw release (or any folder of raw episodes)")
+    droid.add_argument("--out", required=True, help="sharded dataset folder to write")
+    droid.add_argument(
+        "--calibration",
+        help="folder with cam2base_extrinsics.json / cam2base_extrinsic_superset.json / "
+        "intrinsics.json",
+    )
+    droid.add_argument("--cameras", default="exterior_1,exterior_2,wrist")
+    droid.add_argument("--depth", choices=("auto", "stereo", "array"), default="auto")
+    droid.add_argument("--workers", type=int, default=1)
+    droid.add_argument("--episodes-per-shard", type=int, default=64)
+    droid.add_argument("--limit", type=int, help="convert only the first N episodes")
+    droid.add_argument(
+        "--include-failures",
+        action="store_true",
+        help="convert failed demonstrations too (the paper pretrains on successes only)",
+    )
+    _add_preprocessing(droid)
+
+
+def _add_rgb_only(data_commands) -> None:
+    rgb = _command(
+        data_commands,
+        "rgb-only",
+        "data:rgb_only_command",
+        help="convert LeRobotDataset v3 or RLDS DROID releases (no depth)",
+    )
+    rgb.add_argument("format", choices=("lerobot", "rlds"))
+    rgb.add_argument("path", help="LeRobot dataset root, or a folder / file of RLDS tfrecords")
+    rgb.add_argument("--out", required=True, help="episode store to write into")
+    rgb.add_argument(
+        "--include-failures",
+        action="store_true",
+        help="RLDS: convert failed demonstrations too (the paper pretrains on successes only)",
+    )
+    _add_preprocessing(rgb)
+
+
+def _add_preprocessing(parser: argparse.ArgumentParser) -> None:
+    """The paper's DROID preprocessing, shared by the conversions."""
+    parser.add_argument("--size", default="448x252", help="WxH frames are resized to, or native")
+    parser.add_argument("--keep-stationary", action="store_true", help="keep stationary frames")
+    parser.add_argument("--max-actions", type=int, default=600, help="drop longer (0: keep all)")
+    parser.add_argument(
+        "--downsample-to", type=int, default=100, help="actions per trajectory (0: all)"
+    )
+
+
+def add_train(commands) -> None:
+    tr = _command(
+        commands, "train", "train:train_command", help="train a 4D-VLA recipe on an episode store"
+    )
+    tr.add_argument("--recipe", required=True, help="droid-pretrain, libero-finetune or demo-cpu")
+    tr.add_argument("--data", required=True, help="episode store")
+    tr.add_argument("--out", required=True, help="run folder (checkpoints, logs, final model)")
+    tr.add_argument(
+        "--set",
+        nargs="*",
+        metavar="KEY=VALUE",
+        help="override recipe fields, or model.<field> for the model config",
+    )
+    tr.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    tr.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
+
+
+def add_eval(commands) -> None:
+    ev = _command(
+        commands, "eval", "eval:eval_command", help="closed-loop evaluation (needs the sim extra)"
+    )
+    ev.add_argument("benchmark", choices=["libero", "mvbench"])
+    ev.add_argument("checkpoint", help="a from_pretrained folder (a run's model/ or checkpoint)")
+    ev.add_argument("--out", required=True, help="results folder (resumes if it has results)")
+    ev.add_argument("--suite", default="libero_spatial")
+    ev.add_argument("--tasks", default="", help="task indices (default: all)")
+    ev.add_argument("--init-states", default="0-49")
+    ev.add_argument("--seeds", default="0-2")
+    ev.add_argument("--views", default="", help="MV-Bench azimuths: train, test, all or a list")
+    ev.add_argument("--workers", type=int, default=1)
+    ev.add_argument("--size", type=int, default=256, help="render size in pixels")
+    ev.add_argument("--max-steps", type=int, default=0, help="0: the suite's limit")
+    ev.add_argument(
+        "--execute",
+        type=int,
+        default=1,
+        help="actions of each predicted chunk to execute before re-planning (1..chunk)",
+    )
+    ev.add_argument(
+        "--soft-reset",
+        action="store_true",
+        help="reset in place (fast) instead of the protocol's hard reset",
+    )
+
+
+def add_experiments(commands) -> None:
+    demo = _command(
+        commands,
+        "demo",
+        "experiments:demo_command",
+        help="record, train and evaluate a tiny 4D-VLA on CPU",
+    )
+    demo.add_argument("--quick", action="store_true", help="a smoke run of a few minutes")
+    demo.add_argument(
+        "--out", help="default outputs/demo, or outputs/demo-quick with --quick (kept apart)"
+    )
+    demo.add_argument("--workers", type=int, default=2)
+    demo.add_argument("--no-spatial", action="store_true", help="without the 3D embedding")
+
+    exp = _command(
+        commands,
+        "experiment",
+        "experiments:experiment_command",
+        help="the paper's spatial experiments: coordinate chaos, MV-Bench",
+    )
+    exp.add_argument("name", choices=("chaos", "mvbench"))
+    exp.add_argument("--out", default="", help="recordings, runs and evaluations")
+    exp.add_argument("--results", default="", help="one JSON per finished run, then the summary")
+    exp.add_argument("--workers", type=int, default=2, help="simulator processes")
+    exp.add_argument("--quick", action="store_true", help="a smoke run of a few minutes")
+    exp.add_argument(
+        "--ablate",
+        action="store_true",
+        help="also test each 3d model with its spatial embedding removed (is the 3D input used?)",
+    )
+
+
+def add_serve(commands) -> None:
+    sv = _command(
+        commands,
+        "serve",
+        "serve:serve_command",
+        help="serve a checkpoint to robots (websocket + HTTP)",
+    )
+    sv.add_argument("checkpoint")
+    sv.add_argument("--host", default="127.0.0.1")
+    sv.add_argument("--port", type=int, default=8000)
+    sv.add_argument(
+        "--api-key", help="required to bind a non-loopback address (or set FOURDVLA_API_KEY)"
+    )
+    sv.add_argument("--max-batch", type=int, default=8)
+    sv.add_argument("--max-wait-ms", type=float, default=5.0)
+    sv.add_argument("--max-message-mb", type=int, default=32)
+    sv.add_argument("--max-image-side", type=int, default=2048)
+    sv.add_argument("--device", default=None, help="e.g. cuda (default: where it loads)")
+    sv.add_argument("--dtype", choices=["float32", "bfloat16"], default=None)

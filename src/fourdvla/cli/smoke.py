@@ -1,0 +1,49 @@
+"""``fourdvla smoke``: the policy on synthetic RGB-D, printing actions and timings."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from fourdvla.cli.args import names
+from fourdvla.smoke import smoke_run
+
+
+def smoke_command(args: argparse.Namespace) -> int:
+    """A short end-to-end run of the streaming policy on synthetic calibrated RGB-D input."""
+    if args.json and not Path(args.json).resolve().parent.is_dir():  # before the run, not after
+        raise ValueError(f"json: the folder of {args.json} does not exist")
+    views = names(args.views)
+    size = (args.height, args.width)
+    run = smoke_run(args.preset, args.steps, views, args.window, args.num_frames, size, args.dtype)
+    print(
+        f"model {args.preset} ({run['parameters'] / 1e6:.2f} M params, "
+        f"{args.dtype}) built in {run['build_s']:.2f} s; views {', '.join(views)}; window "
+        f"{args.window}, frames {args.num_frames}; input {args.height}x{args.width} RGB-D"
+    )
+    header = "action [dx dy dz droll dpitch dyaw gripper]"
+    print(f"{'step':>4}  {'ms':>7}  {'history offsets':<18} {header}")
+    rows = zip(run["step_ms"], run["history_offsets"], run["actions"], strict=True)
+    for t, (ms, offsets, action) in enumerate(rows):
+        shown = ",".join(map(str, offsets)) or "-"
+        print(f"{t:>4}  {ms:7.1f}  {shown:<18} {np.array2string(action, precision=3)}")
+    finite = bool(np.isfinite(run["actions"]).all())
+    print(
+        f"median step {run['median_step_ms']:.1f} ms (first step {run['first_step_ms']:.1f} ms); "
+        f"all actions finite: {finite}"
+    )
+    if args.json:
+        summary = {
+            "preset": args.preset,
+            "steps": args.steps,
+            "build_s": round(run["build_s"], 3),
+            "first_step_ms": round(run["first_step_ms"], 2),
+            "median_step_ms": round(run["median_step_ms"], 2),
+            "actions": run["actions"].tolist(),
+        }
+        Path(args.json).write_text(json.dumps(summary, indent=2))
+        print(f"wrote {args.json}")
+    return 0 if finite else 1
