@@ -24,7 +24,7 @@ ALLOWED = {
     "eval": {"jobs", "model", "policy", "sim"},
     "serve": {"observation", "policy"},
     "client": {"serve"},
-    "experiments": {"data", "eval", "sim", "train"},
+    "experiments": {"data", "eval", "model", "sim", "train"},
     "demo": {"data", "eval", "policy", "train"},
 }
 EXTRAS = ("sim", "train", "serve", "droid", "rlds", "h5py", "LIBERO", "robosuite", "extra")
