@@ -5,9 +5,13 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 commit_results() {
-  git add benchmarks/results/chaos benchmarks/results/mvbench 2>/dev/null
-  git commit -q -m "results: spatial experiments, runs so far" -- benchmarks/results/chaos \
-    benchmarks/results/mvbench 2>/dev/null || true
+  local folders=()
+  for folder in benchmarks/results/chaos benchmarks/results/mvbench; do
+    [ -d "$folder" ] && folders+=("$folder")  # a missing path would fail the whole command
+  done
+  [ ${#folders[@]} -gt 0 ] || return 0
+  git add "${folders[@]}" &&
+    git commit -q -m "results: spatial experiments, runs so far" -- "${folders[@]}" || true
 }
 ( while sleep 300; do commit_results; done ) &
 committer=$!
