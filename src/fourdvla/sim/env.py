@@ -175,7 +175,7 @@ class LiberoEnv:
             instead of resetting in place (0.02 s; ``set_init_state`` overwrites the full state,
             so trajectories are identical).
         antialias: render with MuJoCo's default 4x multisampling (LIBERO's look); False renders
-            without it, about 3x faster on software GL (the fast mode the spatial experiments
+            without it, faster on software GL (the fast mode the spatial experiments
             record and evaluate with: train and test must render alike).
     """
 
@@ -289,9 +289,10 @@ class LiberoEnv:
 
     def _without_multisampling(self) -> None:
         """Render without MuJoCo's 4x multisampling: with software GL the resolve of the
-        multisampled buffer is most of a render's cost (about 3x faster without; edges are not
-        smoothed, and depth at an edge is one surface's, not a blend). A hard reset rebuilds the
-        model with its default, so this is checked at every render."""
+        multisampled buffer is a large part of a render's cost (``benchmarks/sim_throughput.py``
+        measures both modes). Edges are not smoothed, and depth at an edge is one surface's, not
+        a blend. A hard reset rebuilds the model with its default, so this is checked at every
+        render."""
         quality = self.sim.model._model.vis.quality
         if quality.offsamples:
             quality.offsamples = 0
