@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from dataclasses import replace
 
 import pytest
 
@@ -24,18 +25,9 @@ def checkpoint(tmp_path_factory):
 
 def test_one_short_episode_per_worker_and_resume(checkpoint, tmp_path):
     out = tmp_path / "eval"
+    settings = EvalSettings(checkpoint, out, height=64, width=64, hard_reset=False, max_steps=3)
     info = evaluate_libero(
-        checkpoint,
-        out,
-        tasks=[0],
-        init_states=[0, 1],
-        seeds=[0],
-        workers=2,
-        height=64,
-        width=64,
-        hard_reset=False,
-        max_steps=3,
-        progress=False,
+        settings, tasks=[0], init_states=[0, 1], seeds=[0], workers=2, progress=False
     )
     overall = info["overall"]
     assert overall["n_episodes"] == 2 and overall["pc_success"] == 0.0
@@ -57,19 +49,7 @@ def test_one_short_episode_per_worker_and_resume(checkpoint, tmp_path):
 
     # Resume: finished episodes are skipped, new ones run.
     lines = (out / "episodes.jsonl").read_text().splitlines()
-    again = evaluate_libero(
-        checkpoint,
-        out,
-        tasks=[0],
-        init_states=[0, 1, 2],
-        seeds=[0],
-        workers=1,
-        height=64,
-        width=64,
-        hard_reset=False,
-        max_steps=3,
-        progress=False,
-    )
+    again = evaluate_libero(settings, tasks=[0], init_states=[0, 1, 2], seeds=[0], progress=False)
     assert again["overall"]["n_episodes"] == 3
     new = (out / "episodes.jsonl").read_text().splitlines()
     assert new[:2] == lines and len(new) == 3
@@ -78,20 +58,18 @@ def test_one_short_episode_per_worker_and_resume(checkpoint, tmp_path):
     # Resuming with settings that change results is refused, naming what differs.
     common = dict(tasks=[0], init_states=[0], seeds=[0], progress=False)
     with pytest.raises(ValueError, match=r"height 64 \(now 32\), width 64 \(now 32\)"):
-        evaluate_libero(checkpoint, out, height=32, width=32, hard_reset=False, **common)
+        evaluate_libero(replace(settings, height=32, width=32), **common)
     with pytest.raises(ValueError, match=r"max_steps 3 \(now 4\), hard_reset False \(now True\)"):
-        evaluate_libero(checkpoint, out, height=64, width=64, max_steps=4, **common)
+        evaluate_libero(replace(settings, max_steps=4, hard_reset=True), **common)
     other = tmp_path / "other"
     model = small_model(views=("agentview",))
     randomise_spatial_embedding(model)
     model.save_pretrained(other)
     with pytest.raises(ValueError, match=r"out: .* other settings: checkpoint_sha256"):
-        evaluate_libero(other, out, height=64, width=64, hard_reset=False, max_steps=3, **common)
+        evaluate_libero(replace(settings, checkpoint=other), **common)
     (out / "settings.json").unlink()  # episodes nobody can vouch for
     with pytest.raises(ValueError, match=r"no settings\.json"):
-        evaluate_libero(
-            checkpoint, out, height=64, width=64, hard_reset=False, max_steps=3, **common
-        )
+        evaluate_libero(settings, **common)
     assert (out / "episodes.jsonl").read_text().splitlines() == new
 
 
@@ -116,7 +94,8 @@ def test_an_evaluation_whose_workers_fail_is_incomplete(checkpoint, tmp_path, ca
     out = tmp_path / "eval"
     argv = ["eval", "libero", str(broken), "--out", str(out), "--tasks", "0", "--seeds", "0"]
     argv += ["--init-states", "0-1", "--size", "32", "--max-steps", "2", "--soft-reset"]
-    assert main(argv) == 1
+    assert main([*argv, "--no-antialias"]) == 1
+    assert json.loads((out / "settings.json").read_text())["antialias"] is False
     assert "incomplete: 2 episodes did not run" in capsys.readouterr().err
     overall = json.loads((out / "eval_info.json").read_text())["overall"]
     assert not overall["complete"] and overall["n_missing"] == 2 and overall["n_episodes"] == 0
@@ -131,15 +110,10 @@ def test_an_evaluation_whose_workers_fail_is_incomplete(checkpoint, tmp_path, ca
 
 def test_mvbench_layout(checkpoint, tmp_path):
     info = evaluate_mvbench(
-        checkpoint,
-        tmp_path,
+        EvalSettings(checkpoint, tmp_path, height=48, width=48, hard_reset=False, max_steps=2),
         azimuths=[0, 15],
         tasks=[0],
         init_states=[0],
-        height=48,
-        width=48,
-        hard_reset=False,
-        max_steps=2,
         progress=False,
     )
     assert set(info["per_group"]) == {"mv_000", "mv_015"}
@@ -154,17 +128,19 @@ def test_mvbench_layout(checkpoint, tmp_path):
 
 def test_a_checkpoint_missing_files_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"is missing config\.json, model\.safetensors"):
-        evaluate_libero(tmp_path, tmp_path / "out", tasks=[0], init_states=[0], seeds=[0])
+        evaluate_libero(
+            EvalSettings(tmp_path, tmp_path / "out"), tasks=[0], init_states=[0], seeds=[0]
+        )
 
 
 def test_chunks_executed_open_loop(tmp_path):
     checkpoint = tmp_path / "chunked"
     small_model(views=("agentview",), chunk=3).save_pretrained(checkpoint)
-    common = dict(tasks=[0], init_states=[0], seeds=[0], height=32, width=32, hard_reset=False)
+    common = dict(tasks=[0], init_states=[0], seeds=[0])
+    size = dict(height=32, width=32, hard_reset=False)
     with pytest.raises(ValueError, match=r"execute: 4 must be in 1\.\.3"):
-        evaluate_libero(checkpoint, tmp_path / "bad", execute=4, **common)
-    info = evaluate_libero(
-        checkpoint, tmp_path / "eval", execute=3, max_steps=5, progress=False, **common
-    )
+        evaluate_libero(EvalSettings(checkpoint, tmp_path / "bad", execute=4, **size), **common)
+    settings = EvalSettings(checkpoint, tmp_path / "eval", execute=3, max_steps=5, **size)
+    info = evaluate_libero(settings, progress=False, **common)
     assert info["per_episode"][0]["steps"] == 5 and "error" not in info["per_episode"][0]
     assert info["protocol"]["chunk_execution"].startswith("first 3 action(s)")

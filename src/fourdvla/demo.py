@@ -23,7 +23,7 @@ from pathlib import Path
 
 from fourdvla.data.libero import RecordJob, record_all
 from fourdvla.data.store import EpisodeStore
-from fourdvla.eval import evaluate_libero
+from fourdvla.eval import EvalSettings, evaluate_libero
 from fourdvla.policy import check_execute
 from fourdvla.train import get_recipe, train
 from fourdvla.train.trainer import check_recipe, latest_checkpoint
@@ -129,18 +129,20 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     tick = time.perf_counter()
     evaluation = out / ("eval" if settings.spatial else "eval_no_spatial")
     info = evaluate_libero(
-        run / "model",
-        evaluation,
+        EvalSettings(
+            run / "model",
+            evaluation,
+            height=settings.size,
+            width=settings.size,
+            hard_reset=False,
+            max_steps=settings.max_eval_steps,
+            execute=settings.execute,
+        ),
         suite="libero_spatial",
         tasks=[settings.task],
         init_states=settings.test_states,
         seeds=(0,),
         workers=settings.workers,
-        height=settings.size,
-        width=settings.size,
-        hard_reset=False,
-        max_steps=settings.max_eval_steps,
-        execute=settings.execute,
         progress=progress,
     )
     timings["eval_s"] = time.perf_counter() - tick

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from fourdvla.cli.args import parse_indices, rig_azimuths
-from fourdvla.eval import evaluate_libero, evaluate_mvbench
+from fourdvla.eval import EvalSettings, evaluate_libero, evaluate_mvbench
 from fourdvla.eval.report import azimuth_table, overall_summary, task_table
 
 
@@ -30,22 +30,27 @@ def eval_command(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> dict:
+    settings = EvalSettings(
+        args.checkpoint,
+        args.out,
+        height=args.size,
+        width=args.size,
+        hard_reset=not args.soft_reset,
+        max_steps=args.max_steps,
+        execute=args.execute,
+        antialias=not args.no_antialias,
+    )
     common = {
         "init_states": parse_indices(args.init_states),
         "seeds": parse_indices(args.seeds),
         "workers": args.workers,
-        "height": args.size,
-        "width": args.size,
-        "hard_reset": not args.soft_reset,
-        "max_steps": args.max_steps,
-        "execute": args.execute,
         "tasks": parse_indices(args.tasks) if args.tasks else None,
     }
     if args.benchmark == "libero":
         if args.views:
             raise ValueError("views: MV-Bench azimuths; `eval libero` uses the model's own views")
-        return evaluate_libero(args.checkpoint, args.out, suite=args.suite, **common)
+        return evaluate_libero(settings, suite=args.suite, **common)
     if args.suite != "libero_spatial":
         raise ValueError("suite: MV-Bench is libero_spatial seen from the rig")
     azimuths = rig_azimuths(args.views) if args.views else None
-    return evaluate_mvbench(args.checkpoint, args.out, azimuths=azimuths, **common)
+    return evaluate_mvbench(settings, azimuths=azimuths, **common)

@@ -76,6 +76,9 @@ def add_sim(commands) -> None:
         "--keep-failed", action="store_true", help="also store expert rollouts that fail the task"
     )
     rec.add_argument("--out", default="outputs/episodes", help="episode store to write into")
+    rec.add_argument(
+        "--no-antialias", action="store_true", help="render without multisampling (faster)"
+    )
 
 
 def add_data(commands) -> None:
@@ -208,6 +211,11 @@ def add_eval(commands) -> None:
         "--soft-reset",
         action="store_true",
         help="reset in place (fast) instead of the protocol's hard reset",
+    )
+    ev.add_argument(
+        "--no-antialias",
+        action="store_true",
+        help="render without multisampling (the fast mode: evaluate as the data was rendered)",
     )
 
 

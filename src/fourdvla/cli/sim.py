@@ -44,7 +44,15 @@ def record_jobs(args: argparse.Namespace) -> list[RecordJob]:
     jobs = []
     for task in parse_indices(args.tasks):
         for init_state in parse_indices(args.init_states):
-            job = RecordJob(args.suite, task, init_state, out=args.out, seed=args.seed, **options)
+            job = RecordJob(
+                args.suite,
+                task,
+                init_state,
+                out=args.out,
+                seed=args.seed,
+                antialias=not args.no_antialias,
+                **options,
+            )
             if replay is not None:
                 if job.name not in replay:
                     raise ValueError(f"replay: {args.replay} has no episode {job.name}")

@@ -1,5 +1,6 @@
 """Closed-loop evaluation: LIBERO suites and MV-Bench."""
 
 from fourdvla.eval.libero import evaluate_libero, evaluate_mvbench
+from fourdvla.eval.runner import EvalSettings
 
-__all__ = ["evaluate_libero", "evaluate_mvbench"]
+__all__ = ["EvalSettings", "evaluate_libero", "evaluate_mvbench"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 from fourdvla.eval.report import (
@@ -32,54 +33,37 @@ INFO_FILE = "eval_info.json"
 
 
 def evaluate_libero(
-    checkpoint: str | Path,
-    out: str | Path,
+    settings: EvalSettings,
     suite: str = "libero_spatial",
     tasks: Sequence[int] | None = None,
     init_states: Sequence[int] = range(50),
     seeds: Sequence[int] = (0, 1, 2),
     workers: int = 1,
-    height: int = 256,
-    width: int = 256,
-    hard_reset: bool = True,
-    max_steps: int = 0,
-    execute: int = 1,
-    antialias: bool = True,
     progress: bool = True,
 ) -> dict:
-    """Evaluate a checkpoint on LIBERO; writes eval_info.json and returns it. ``execute``: actions
-    of each predicted chunk run before the next prediction (``EvalSettings.execute``);
-    ``antialias``: the render mode (``LiberoEnv``), as the training data was rendered."""
-    config = _checkpoint_config(checkpoint)
+    """Evaluate ``settings.checkpoint`` on LIBERO (every task of ``suite`` unless ``tasks``)
+    into ``settings.out``; writes eval_info.json and returns it."""
+    config = _checkpoint_config(settings.checkpoint)
     tasks = list(range(len(suite_tasks(suite)))) if tasks is None else list(tasks)
     camera_map = tuple((v, v) for v in config.views)
     jobs = [EvalJob(suite, t, i, s, camera_map) for s in seeds for t in tasks for i in init_states]
-    settings = EvalSettings(
-        str(checkpoint), str(out), height, width, hard_reset, max_steps, execute, antialias
-    )
     return _run(jobs, settings, config, workers, progress)
 
 
 def evaluate_mvbench(
-    checkpoint: str | Path,
-    out: str | Path,
+    settings: EvalSettings,
     azimuths: Sequence[int] | None = None,
     tasks: Sequence[int] | None = None,
     init_states: Sequence[int] = range(50),
     seeds: Sequence[int] = (0,),
     workers: int = 1,
-    height: int = 256,
-    width: int = 256,
-    hard_reset: bool = True,
-    max_steps: int = 0,
-    execute: int = 1,
-    antialias: bool = True,
     progress: bool = True,
 ) -> dict:
-    """MV-Bench: libero_spatial seen from the rig. The model's primary view is fed the rig view
-    ``mv_<azimuth>`` (other views, e.g. the wrist, stay as they are). Results are grouped by
-    view; writes the paper's table (``mvbench_table.txt``) and a polar plot."""
-    config = _checkpoint_config(checkpoint)
+    """MV-Bench: libero_spatial seen from the rig (every view unless ``azimuths``). The model's
+    primary view is fed the rig view ``mv_<azimuth>`` (other views, e.g. the wrist, stay as
+    they are). Results are grouped by view; writes the paper's table (``mvbench_table.txt``) and
+    a polar plot."""
+    config = _checkpoint_config(settings.checkpoint)
     suite = "libero_spatial"
     tasks = list(range(len(suite_tasks(suite)))) if tasks is None else list(tasks)
     azimuths = list(azimuths) if azimuths is not None else [*TRAIN_AZIMUTHS, *TEST_AZIMUTHS]
@@ -92,25 +76,15 @@ def evaluate_mvbench(
             for t in tasks
             for i in init_states
         ]
-    extra = {"benchmark": "MV-Bench", "azimuths": azimuths}
-    settings = EvalSettings(
-        str(checkpoint),
-        str(out),
-        height,
-        width,
-        hard_reset,
-        max_steps,
-        execute,
-        antialias,
-        extra=extra,
-    )
-    info = _run(jobs, settings, config, workers, progress)
+    extra = {**settings.extra, "benchmark": "MV-Bench", "azimuths": azimuths}
+    info = _run(jobs, replace(settings, extra=extra), config, workers, progress)
     overall = info["overall"]
     overall["in_view_pc_success"] = mean_success(view_success(info, TRAIN_AZIMUTHS))
     overall["cross_view_pc_success"] = mean_success(view_success(info, tuple(TEST_AZIMUTHS)))
-    (Path(out) / INFO_FILE).write_text(json.dumps(info, indent=2))
-    (Path(out) / "mvbench_table.txt").write_text(azimuth_table(info) + "\n")
-    polar_plot(info, Path(out) / "mvbench_polar.png")
+    out = Path(settings.out)
+    (out / INFO_FILE).write_text(json.dumps(info, indent=2))
+    (out / "mvbench_table.txt").write_text(azimuth_table(info) + "\n")
+    polar_plot(info, out / "mvbench_polar.png")
     return info
 
 

@@ -35,21 +35,36 @@ SETTINGS_FILE = "settings.json"
 
 @dataclass(frozen=True)
 class EvalSettings:
-    """What is shared by all episodes of one evaluation."""
+    """What every episode of one evaluation shares.
+
+    Attributes:
+        checkpoint: a ``from_pretrained`` folder; out: where episodes and reports go.
+        height / width: the rendered image size in pixels.
+        hard_reset: rebuild the simulation at every reset (the common protocol).
+        max_steps: the step limit after the wait steps (0: the suite's).
+        execute: actions of each predicted chunk executed before the next prediction (ACT-style
+            open loop; the frames in between still enter the policy's window); 1 re-plans at
+            every step.
+        antialias: the render mode (``LiberoEnv``); evaluate as the training data was rendered.
+        videos_per_task: rollout videos kept per task; device: where the model runs.
+        extra: facts added to the report's protocol.
+    """
 
     checkpoint: str
     out: str
     height: int = 256
     width: int = 256
     hard_reset: bool = True
-    max_steps: int = 0  # 0: the suite's limit
-    # Actions of each predicted chunk executed before the next prediction (ACT-style open loop;
-    # the frames in between still enter the policy's window). 1 re-plans every step.
+    max_steps: int = 0
     execute: int = 1
-    antialias: bool = True  # the render mode (LiberoEnv.antialias)
+    antialias: bool = True
     videos_per_task: int = 1
     device: str = "cpu"
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):  # paths as strings: they go into JSON reports
+        object.__setattr__(self, "checkpoint", str(self.checkpoint))
+        object.__setattr__(self, "out", str(self.out))
 
 
 def checkpoint_hash(checkpoint: str | Path) -> str:

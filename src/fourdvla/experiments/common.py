@@ -24,7 +24,7 @@ import numpy as np
 from scipy.stats import binomtest
 
 from fourdvla.data.libero import RecordJob, record_all
-from fourdvla.eval import evaluate_mvbench
+from fourdvla.eval import EvalSettings, evaluate_mvbench
 from fourdvla.model import FourDVLA
 from fourdvla.sim.cameras import TRAIN_AZIMUTHS, view_name
 from fourdvla.train import Recipe, get_recipe, train
@@ -242,20 +242,23 @@ def evaluate_run(
     progress: bool,
 ) -> dict:
     """Evaluate a checkpoint from ``azimuths``; returns its counts per view."""
-    info = evaluate_mvbench(
+    settings = EvalSettings(
         checkpoint,
         out,
-        azimuths=azimuths,
-        tasks=[recording.task],
-        init_states=evaluation.init_states,
-        seeds=(0,),
-        workers=workers,
         height=recording.size,
         width=recording.size,
         hard_reset=False,
         max_steps=evaluation.max_steps,
         execute=evaluation.execute,
         antialias=recording.antialias,
+    )
+    info = evaluate_mvbench(
+        settings,
+        azimuths=azimuths,
+        tasks=[recording.task],
+        init_states=evaluation.init_states,
+        seeds=(0,),
+        workers=workers,
         progress=progress,
     )
     if not info["overall"]["complete"]:
