@@ -11,6 +11,7 @@ from scipy.stats import beta
 
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
+from fourdvla.cli import main
 from fourdvla.experiments import ChaosProtocol, MVBenchProtocol, run_chaos, run_mvbench
 from fourdvla.experiments.common import ResultsFolder, interval, pooled
 
@@ -51,6 +52,13 @@ def test_a_second_run_skips_finished_runs_and_refuses_another_protocol(quick):
     results = root / "chaos"
     before = {p.name: p.stat().st_mtime_ns for p in results.glob("*_seed0.json")}
     run_chaos(ChaosProtocol.quick(), root / "out", results, workers=0, progress=False)
+    assert before == {p.name: p.stat().st_mtime_ns for p in results.glob("*_seed0.json")}
+    # --report summarises what is there and runs nothing, not even with its folders gone.
+    (results / "table.md").unlink()
+    argv = ["experiment", "chaos", "--quick", "--report", "--results", str(results)]
+    assert main([*argv, "--out", str(root / "nowhere")]) == 0
+    assert "| 0 (±0°) | rgb |" in (results / "table.md").read_text()
+    assert not (root / "nowhere").exists()
     assert before == {p.name: p.stat().st_mtime_ns for p in results.glob("*_seed0.json")}
     other = ChaosProtocol(recording=ChaosProtocol.quick().recording, seeds=(0,))
     with pytest.raises(ValueError, match="another protocol"):

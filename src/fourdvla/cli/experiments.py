@@ -6,7 +6,14 @@ import argparse
 from pathlib import Path
 
 from fourdvla.demo import DemoSettings, run_demo
-from fourdvla.experiments import ChaosProtocol, MVBenchProtocol, run_chaos, run_mvbench
+from fourdvla.experiments import (
+    ChaosProtocol,
+    MVBenchProtocol,
+    chaos,
+    mvbench,
+    run_chaos,
+    run_mvbench,
+)
 
 
 def demo_command(args: argparse.Namespace) -> int:
@@ -28,15 +35,18 @@ def demo_command(args: argparse.Namespace) -> int:
 
 def experiment_command(args: argparse.Namespace) -> int:
     """The paper's spatial experiments, resumable run by run (``fourdvla.experiments``)."""
-    protocol_type, run = {
-        "chaos": (ChaosProtocol, run_chaos),
-        "mvbench": (MVBenchProtocol, run_mvbench),
+    protocol_type, run, report = {
+        "chaos": (ChaosProtocol, run_chaos, chaos.report),
+        "mvbench": (MVBenchProtocol, run_mvbench, mvbench.report),
     }[args.name]
     protocol = protocol_type.quick() if args.quick else protocol_type()
     quick = "-quick" if args.quick else ""
     results = args.results or f"benchmarks/results/{args.name}{quick}"
     out = args.out or f"outputs/experiments/spatial{quick}"
-    summary = run(protocol, out, results, workers=args.workers, ablate=args.ablate)
+    if args.report:
+        summary = report(protocol, results)
+    else:
+        summary = run(protocol, out, results, workers=args.workers, ablate=args.ablate)
     print((Path(results) / "table.md").read_text(), end="")
     print(f"results: {results} ({'complete' if summary['complete'] else 'incomplete'})")
     return 0

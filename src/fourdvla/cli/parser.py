@@ -249,6 +249,9 @@ def add_experiments(commands) -> None:
         action="store_true",
         help="also test each 3d model with its spatial embedding removed (is the 3D input used?)",
     )
+    exp.add_argument(
+        "--report", action="store_true", help="summarise the finished runs only; run nothing"
+    )
 
 
 def add_serve(commands) -> None:

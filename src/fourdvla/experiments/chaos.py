@@ -17,18 +17,17 @@ Outputs: one JSON per (arm, level, seed) run in the results folder, then ``summa
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 from fourdvla.experiments.common import (
     ABLATED,
-    ARMS,
     LABELS,
-    Evaluation,
-    Recording,
+    QUICK,
+    Protocol,
     ResultsFolder,
     Run,
-    Training,
     pooled,
     run_all,
     shown_arms,
@@ -36,28 +35,17 @@ from fourdvla.experiments.common import (
 
 
 @dataclass(frozen=True)
-class ChaosProtocol:
-    """The experiment, fixed before it runs. ``levels`` are rotation magnitudes in degrees."""
+class ChaosProtocol(Protocol):
+    """The experiment, fixed before it runs. ``levels`` are rotation magnitudes in degrees;
+    ``translation_m`` bounds the translation at every level."""
 
-    recording: Recording = field(default_factory=Recording)
-    training: Training = field(default_factory=Training)
-    evaluation: Evaluation = field(default_factory=Evaluation)
     levels: tuple[float, ...] = (0.0, 15.0, 30.0, 90.0)
     translation_m: float = 0.5
-    arms: tuple[str, ...] = tuple(ARMS)
-    seeds: tuple[int, ...] = (0, 1, 2)
 
     @classmethod
     def quick(cls) -> ChaosProtocol:
-        """A smoke run of a few minutes: two trajectories from two views, levels 0 and 90, one
-        seed, a few training steps, one short episode per view."""
-        return cls(
-            recording=Recording(init_states=(0, 1), pool=(0, 60), views_per_trajectory=1),
-            training=Training(steps=4, batch_size=8, checkpoint_every=2),
-            evaluation=Evaluation(init_states=(40,), max_steps=8),
-            levels=(0.0, 90.0),
-            seeds=(0,),
-        )
+        """A smoke run of a few minutes (``common.QUICK``) at levels 0 and 90."""
+        return cls(**QUICK, levels=(0.0, 90.0))
 
 
 def run_name(arm: str, level: int, seed: int) -> str:
@@ -87,8 +75,16 @@ def run_chaos(
                 pool = protocol.recording.pool
                 runs.append(Run(name, recipe, pool, facts, train_dir=name, eval_dir=name))
     evaluation = protocol.evaluation
-    run_all(runs, folder, protocol.recording, evaluation, Path(out), workers, progress, ablate)
+    rewrite = partial(summarise, protocol, folder)
+    run_all(
+        runs, folder, protocol.recording, evaluation, Path(out), workers, progress, ablate, rewrite
+    )
     return summarise(protocol, folder)
+
+
+def report(protocol: ChaosProtocol, results: str | Path) -> dict:
+    """Summarise the runs in ``results`` without running any (summary.json, table.md, plot)."""
+    return summarise(protocol, ResultsFolder(results, protocol, "chaos"))
 
 
 def summarise(protocol: ChaosProtocol, folder: ResultsFolder) -> dict:

@@ -17,7 +17,8 @@ import json
 import os
 import platform
 import time
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +114,28 @@ class Evaluation:
     execute: int = 4
 
 
+@dataclass(frozen=True)
+class Protocol:
+    """What both experiments fix before they run: the data, the training, the test, the arms
+    and the training seeds."""
+
+    recording: Recording = field(default_factory=Recording)
+    training: Training = field(default_factory=Training)
+    evaluation: Evaluation = field(default_factory=Evaluation)
+    arms: tuple[str, ...] = tuple(ARMS)
+    seeds: tuple[int, ...] = (0, 1, 2)
+
+
+# The smoke runs' share: two trajectories from two views, a few training steps, one short
+# episode per view, one seed.
+QUICK = {
+    "recording": Recording(init_states=(0, 1), pool=(0, 60), views_per_trajectory=1),
+    "training": Training(steps=4, batch_size=8, checkpoint_every=2),
+    "evaluation": Evaluation(init_states=(40,), max_steps=8),
+    "seeds": (0,),
+}
+
+
 def protocol_id(protocol) -> str:
     """A short hash of a protocol: results made under another protocol are never mixed in."""
     text = json.dumps(asdict(protocol), sort_keys=True)
@@ -177,9 +200,11 @@ def run_all(
     workers: int,
     progress: bool,
     ablate: bool = False,
+    on_result: Callable[[], object] = lambda: None,
 ) -> None:
     """Record (once), train and evaluate every run whose results file is not there yet; with
-    ``ablate``, also test each spatial run's model without its embedding."""
+    ``ablate``, also test each spatial run's model without its embedding. ``on_result`` runs
+    after each results file is written (the summary is rewritten, so a part-run reads too)."""
     todo = [r for r in runs if folder.load(r.name) is None]
     if todo:
         record(recording, out / "episodes", workers, progress)
@@ -195,6 +220,7 @@ def run_all(
             progress,
         )
         folder.save(run.name, {**run.facts, "train_s": train_s} | counts)
+        on_result()
         if progress:
             print(f"{run.name}: {counts['successes']}/{counts['episodes']}")
     for run in runs if ablate else ():
@@ -211,6 +237,7 @@ def run_all(
             progress,
         )
         folder.save(run.ablated, {**run.facts, "arm": ABLATED} | counts)
+        on_result()
 
 
 def record(recording: Recording, store: Path, workers: int, progress: bool) -> None:

@@ -14,20 +14,19 @@ run into one ``--out``. Outputs: one JSON per (arm, seed) run, then ``summary.js
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from fourdvla.experiments.common import (
     ABLATED,
-    ARMS,
     LABELS,
-    Evaluation,
-    Recording,
+    QUICK,
+    Protocol,
     ResultsFolder,
     Run,
-    Training,
     pooled,
     run_all,
 )
@@ -35,26 +34,16 @@ from fourdvla.sim.cameras import TEST_AZIMUTHS, view_name
 
 
 @dataclass(frozen=True)
-class MVBenchProtocol:
-    """The experiment, fixed before it runs: training views are the recording's pool."""
+class MVBenchProtocol(Protocol):
+    """The experiment, fixed before it runs: training views are the recording's pool, tested
+    with them and the ``cross_views``."""
 
-    recording: Recording = field(default_factory=Recording)
-    training: Training = field(default_factory=Training)
-    evaluation: Evaluation = field(default_factory=Evaluation)
     cross_views: tuple[int, ...] = tuple(TEST_AZIMUTHS)
-    arms: tuple[str, ...] = tuple(ARMS)
-    seeds: tuple[int, ...] = (0, 1, 2)
 
     @classmethod
     def quick(cls) -> MVBenchProtocol:
-        """A smoke run: the chaos quick run's recordings, one seed, one cross view."""
-        return cls(
-            recording=Recording(init_states=(0, 1), pool=(0, 60), views_per_trajectory=1),
-            training=Training(steps=4, batch_size=8, checkpoint_every=2),
-            evaluation=Evaluation(init_states=(40,), max_steps=8),
-            cross_views=(30,),
-            seeds=(0,),
-        )
+        """A smoke run (``common.QUICK``, the chaos quick run's recordings), one cross view."""
+        return cls(**QUICK, cross_views=(30,))
 
     @property
     def views(self) -> tuple[int, ...]:
@@ -88,8 +77,16 @@ def run_mvbench(
         for arm in protocol.arms
     ]
     evaluation = protocol.evaluation
-    run_all(runs, folder, protocol.recording, evaluation, Path(out), workers, progress, ablate)
+    rewrite = partial(summarise, protocol, folder)
+    run_all(
+        runs, folder, protocol.recording, evaluation, Path(out), workers, progress, ablate, rewrite
+    )
     return summarise(protocol, folder)
+
+
+def report(protocol: MVBenchProtocol, results: str | Path) -> dict:
+    """Summarise the runs in ``results`` without running any (summary.json, table.md, plot)."""
+    return summarise(protocol, ResultsFolder(results, protocol, "mvbench"))
 
 
 def _subset(result: dict, azimuths) -> dict:
