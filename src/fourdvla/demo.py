@@ -177,7 +177,7 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
         "episodes": len(episodes),
         "timings_s": timings,
         "total_s": sum(timings.values()),
-        "eval_info": str(evaluation / "eval_info.json"),
+        "eval_info": str((evaluation / "eval_info.json").relative_to(out)),  # the run folder's
     }
     (report / f"results{suffix}.json").write_text(json.dumps(results, indent=2))
     return results
