@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# The full spatial experiments in the background, resumable: chaos, then MV-Bench (they share
-# the recordings in outputs/experiments/spatial). Each finished run's JSON is committed as it
-# lands (only the results folders), so an interrupted experiment continues in a later session.
+# The full spatial experiments in the background, resumable, one seed at a time: for each seed,
+# chaos with the 3d models' test-time ablation, then MV-Bench (they share the recordings in
+# outputs/experiments/spatial), so a cut-off session leaves whole seeds of both experiments.
+# Each finished run's JSON is committed as it lands (only the results folders), so an
+# interrupted experiment continues in a later session.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 commit_results() {
@@ -16,7 +18,10 @@ commit_results() {
 ( while sleep 300; do commit_results; done ) &
 committer=$!
 trap 'kill $committer 2>/dev/null' EXIT
-.venv/bin/fourdvla experiment chaos --workers 2 && .venv/bin/fourdvla experiment mvbench --workers 2
-status=$?
+status=0
+for seed in 0 1 2; do
+  .venv/bin/fourdvla experiment chaos --workers 2 --ablate --seeds "$seed" &&
+    .venv/bin/fourdvla experiment mvbench --workers 2 --ablate --seeds "$seed" || { status=$?; break; }
+done
 commit_results
 exit $status

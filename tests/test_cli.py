@@ -98,16 +98,17 @@ def test_help_does_not_wait_for_torch():
 def test_experiment_runs_the_named_protocol_into_its_folders(tmp_path, monkeypatch, capsys):
     calls = []
 
-    def run(protocol, out, results, workers, ablate):
-        calls.append((protocol, out, workers, ablate))
+    def run(protocol, out, results, workers, ablate, seeds):
+        calls.append((protocol, out, workers, ablate, seeds))
         Path(results).mkdir()
         (Path(results) / "table.md").write_text("| arm | success |\n")
         return {"complete": False}
 
     monkeypatch.setattr(experiments, "run_mvbench", run)
     results = tmp_path / "results"
-    assert main(["experiment", "mvbench", "--quick", "--results", str(results), "--ablate"]) == 0
+    argv = ["experiment", "mvbench", "--quick", "--results", str(results), "--ablate"]
+    assert main([*argv, "--seeds", "0"]) == 0
     assert calls == [
-        (experiments.MVBenchProtocol.quick(), "outputs/experiments/spatial-quick", 2, True)
+        (experiments.MVBenchProtocol.quick(), "outputs/experiments/spatial-quick", 2, True, (0,))
     ]
     assert capsys.readouterr().out == f"| arm | success |\nresults: {results} (incomplete)\n"

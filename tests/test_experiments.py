@@ -13,7 +13,7 @@ pytest.importorskip("libero.libero", reason="needs the sim extra")
 
 from fourdvla.cli import main
 from fourdvla.experiments import ChaosProtocol, MVBenchProtocol, run_chaos, run_mvbench
-from fourdvla.experiments.common import ResultsFolder, interval, pooled
+from fourdvla.experiments.common import ResultsFolder, interval, pooled, seeds_to_run
 
 
 @pytest.fixture(scope="module")
@@ -103,3 +103,11 @@ def test_pooled_statistics_against_a_direct_computation():
     low, high = beta.ppf(0.025, 9, 4), beta.ppf(0.975, 10, 3)
     assert cell["ci95"] == pytest.approx([100 * low, 100 * high], abs=1e-6)
     assert interval(0, 10) == pytest.approx((0.0, 100 * (1 - 0.025**0.1)), abs=1e-6)
+
+
+def test_seeds_to_run_keeps_the_protocol_order_and_refuses_unknown_seeds():
+    protocol = ChaosProtocol()
+    assert seeds_to_run(protocol, None) == (0, 1, 2)
+    assert seeds_to_run(protocol, (2, 1)) == (1, 2)
+    with pytest.raises(ValueError, match=r"\[7\] are not in the protocol's seeds"):
+        seeds_to_run(protocol, (1, 7))

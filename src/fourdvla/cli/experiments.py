@@ -46,7 +46,8 @@ def experiment_command(args: argparse.Namespace) -> int:
     if args.report:
         summary = report(protocol, results)
     else:
-        summary = run(protocol, out, results, workers=args.workers, ablate=args.ablate)
+        seeds = tuple(int(s) for s in args.seeds.split(",")) if args.seeds else None
+        summary = run(protocol, out, results, workers=args.workers, ablate=args.ablate, seeds=seeds)
     print((Path(results) / "table.md").read_text(), end="")
     print(f"results: {results} ({'complete' if summary['complete'] else 'incomplete'})")
     return 0

@@ -250,6 +250,11 @@ def add_experiments(commands) -> None:
         help="also test each 3d model with its spatial embedding removed (is the 3D input used?)",
     )
     exp.add_argument(
+        "--seeds",
+        default="",
+        help="comma-separated: run only these of the protocol's seeds now (default: all)",
+    )
+    exp.add_argument(
         "--report", action="store_true", help="summarise the finished runs only; run nothing"
     )
 

@@ -30,6 +30,7 @@ from fourdvla.experiments.common import (
     Run,
     pooled,
     run_all,
+    seeds_to_run,
     shown_arms,
 )
 
@@ -59,12 +60,14 @@ def run_chaos(
     workers: int = 2,
     progress: bool = True,
     ablate: bool = False,
+    seeds: tuple[int, ...] | None = None,
 ) -> dict:
     """Run every (arm, level, seed) not yet in ``results`` (recordings, runs and evaluations go
-    under ``out``; ``workers`` simulator processes); then summarise all of them."""
+    under ``out``; ``workers`` simulator processes), of ``seeds`` only if given; then summarise
+    all of them."""
     folder = ResultsFolder(results, protocol, "chaos")
     runs = []
-    for seed in protocol.seeds:  # seed-major: a part-run covers every level
+    for seed in seeds_to_run(protocol, seeds):  # seed-major: a part-run covers every level
         for level, degrees in enumerate(protocol.levels):
             for arm in protocol.arms:
                 name = run_name(arm, level, seed)

@@ -136,6 +136,17 @@ QUICK = {
 }
 
 
+def seeds_to_run(protocol: Protocol, seeds: tuple[int, ...] | None) -> tuple[int, ...]:
+    """The protocol's seeds to run now: all of them, or the chosen ones (``--seeds``), so a
+    session can finish one seed of every arm and level before starting the next."""
+    if seeds is None:
+        return protocol.seeds
+    unknown = sorted(set(seeds) - set(protocol.seeds))
+    if unknown:
+        raise ValueError(f"seeds: {unknown} are not in the protocol's seeds {protocol.seeds}")
+    return tuple(s for s in protocol.seeds if s in seeds)
+
+
 def protocol_id(protocol) -> str:
     """A short hash of a protocol: results made under another protocol are never mixed in."""
     text = json.dumps(asdict(protocol), sort_keys=True)

@@ -29,6 +29,7 @@ from fourdvla.experiments.common import (
     Run,
     pooled,
     run_all,
+    seeds_to_run,
 )
 from fourdvla.sim.cameras import TEST_AZIMUTHS, view_name
 
@@ -61,8 +62,10 @@ def run_mvbench(
     workers: int = 2,
     progress: bool = True,
     ablate: bool = False,
+    seeds: tuple[int, ...] | None = None,
 ) -> dict:
-    """Run every (arm, seed) not yet in ``results``; then summarise all of them."""
+    """Run every (arm, seed) not yet in ``results``, of ``seeds`` only if given; then summarise
+    all of them."""
     folder = ResultsFolder(results, protocol, "mvbench")
     runs = [
         Run(
@@ -73,7 +76,7 @@ def run_mvbench(
             train_dir=f"{run_name(arm, seed)}_nochaos",
             eval_dir=f"mvbench_{run_name(arm, seed)}",
         )
-        for seed in protocol.seeds
+        for seed in seeds_to_run(protocol, seeds)
         for arm in protocol.arms
     ]
     evaluation = protocol.evaluation
