@@ -111,3 +111,35 @@ def test_seeds_to_run_keeps_the_protocol_order_and_refuses_unknown_seeds():
     assert seeds_to_run(protocol, (2, 1)) == (1, 2)
     with pytest.raises(ValueError, match=r"\[7\] are not in the protocol's seeds"):
         seeds_to_run(protocol, (1, 7))
+
+
+def test_history_quick_runs_each_arm_and_tests_the_history_models_without_history(tmp_path):
+    out, results = tmp_path / "out", tmp_path / "history"
+    command = [sys.executable, "-m", "fourdvla.cli", "experiment", "history", "--quick"]
+    command += ["--out", str(out), "--results", str(results), "--workers", "0", "--ablate"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    names = {"single_seed0", "mbs_seed0", "mbs-nohistory_seed0"}  # single has no history
+    assert {p.stem for p in results.glob("*_seed0.json")} == names
+    run = json.loads((results / "mbs_seed0.json").read_text())
+    assert run["group"] == "sampler (k = 3, n = 10)" and run["episodes"] == 1
+    assert set(run["per_task"]) == {"task0"}
+    ablated = json.loads((results / "mbs-nohistory_seed0.json").read_text())
+    assert ablated["arm"] == "mbs-nohistory" and ablated["episodes"] == 1
+    # The arms differ in k only; the ablation is the mbs model read with k = 1.
+    recipe = json.loads((out / "runs" / "single_seed0" / "recipe.json").read_text())
+    assert recipe["model"]["num_frames"] == 1 and recipe["model"]["views"] == ["agentview"]
+    config = json.loads(
+        (out / "runs" / "mbs_seed0" / "model_nohistory" / "config.json").read_text()
+    )
+    assert config["num_frames"] == 1 and config["window"] == 10
+    weights = load_file(out / "runs" / "mbs_seed0" / "model" / "model.safetensors")
+    assert (
+        weights.keys()
+        == load_file(out / "runs" / "mbs_seed0" / "model_nohistory" / "model.safetensors").keys()
+    )
+    summary = json.loads((results / "summary.json").read_text())
+    assert summary["complete"] and set(summary["cells"]) == {"single", "mbs", "mbs-nohistory"}
+    table = (results / "table.md").read_text()
+    assert "| sampler (k = 3, n = 10) | single |" in table and "| 73.8 |" in table
+    assert (results / "history.png").stat().st_size > 0

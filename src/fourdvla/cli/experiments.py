@@ -8,10 +8,13 @@ from pathlib import Path
 from fourdvla.demo import DemoSettings, run_demo
 from fourdvla.experiments import (
     ChaosProtocol,
+    HistoryProtocol,
     MVBenchProtocol,
     chaos,
+    history,
     mvbench,
     run_chaos,
+    run_history,
     run_mvbench,
 )
 
@@ -34,15 +37,17 @@ def demo_command(args: argparse.Namespace) -> int:
 
 
 def experiment_command(args: argparse.Namespace) -> int:
-    """The paper's spatial experiments, resumable run by run (``fourdvla.experiments``)."""
+    """The paper's experiments, resumable run by run (``fourdvla.experiments``)."""
     protocol_type, run, report = {
         "chaos": (ChaosProtocol, run_chaos, chaos.report),
         "mvbench": (MVBenchProtocol, run_mvbench, mvbench.report),
+        "history": (HistoryProtocol, run_history, history.report),
     }[args.name]
     protocol = protocol_type.quick() if args.quick else protocol_type()
     quick = "-quick" if args.quick else ""
     results = args.results or f"benchmarks/results/{args.name}{quick}"
-    out = args.out or f"outputs/experiments/spatial{quick}"
+    store = "history" if args.name == "history" else "spatial"  # chaos and mvbench share data
+    out = args.out or f"outputs/experiments/{store}{quick}"
     if args.report:
         summary = report(protocol, results)
     else:

@@ -237,9 +237,9 @@ def add_experiments(commands) -> None:
         commands,
         "experiment",
         "experiments:experiment_command",
-        help="the paper's spatial experiments: coordinate chaos, MV-Bench",
+        help="the paper's experiments: coordinate chaos, MV-Bench, history and ablation arms",
     )
-    exp.add_argument("name", choices=("chaos", "mvbench"))
+    exp.add_argument("name", choices=("chaos", "mvbench", "history"))
     exp.add_argument("--out", default="", help="recordings, runs and evaluations")
     exp.add_argument("--results", default="", help="one JSON per finished run, then the summary")
     exp.add_argument("--workers", type=int, default=2, help="simulator processes")
@@ -247,7 +247,8 @@ def add_experiments(commands) -> None:
     exp.add_argument(
         "--ablate",
         action="store_true",
-        help="also test each 3d model with its spatial embedding removed (is the 3D input used?)",
+        help="also test each model without its input under study (3d: the spatial embedding; "
+        "history: the history frames): is that input used at all?",
     )
     exp.add_argument(
         "--seeds",

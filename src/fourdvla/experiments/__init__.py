@@ -1,8 +1,20 @@
 """The paper's experiments at the scale of one machine: coordinate-system chaos
-(``experiments.chaos``) and MV-Bench in-view / cross-view (``experiments.mvbench``)."""
+(``experiments.chaos``), MV-Bench in-view / cross-view (``experiments.mvbench``), and history and
+the ablation arms (``experiments.history``)."""
 
-from fourdvla.experiments import chaos, mvbench
+from fourdvla.experiments import chaos, history, mvbench
 from fourdvla.experiments.chaos import ChaosProtocol, run_chaos
+from fourdvla.experiments.history import HistoryProtocol, run_history
 from fourdvla.experiments.mvbench import MVBenchProtocol, run_mvbench
 
-__all__ = ["ChaosProtocol", "MVBenchProtocol", "chaos", "mvbench", "run_chaos", "run_mvbench"]
+__all__ = [
+    "ChaosProtocol",
+    "HistoryProtocol",
+    "MVBenchProtocol",
+    "chaos",
+    "history",
+    "mvbench",
+    "run_chaos",
+    "run_history",
+    "run_mvbench",
+]

@@ -32,6 +32,7 @@ from fourdvla.experiments.common import (
     run_all,
     seeds_to_run,
     shown_arms,
+    spatial_ablation,
 )
 
 
@@ -76,7 +77,8 @@ def run_chaos(
                 )
                 facts = {"arm": arm, "level": level, "rotation_deg": degrees, "seed": seed}
                 pool = protocol.recording.pool
-                runs.append(Run(name, recipe, pool, facts, train_dir=name, eval_dir=name))
+                ablated = spatial_ablation(name, recipe)
+                runs.append(Run(name, recipe, pool, facts, name, name, ablated))
     evaluation = protocol.evaluation
     rewrite = partial(summarise, protocol, folder)
     run_all(

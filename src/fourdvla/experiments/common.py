@@ -25,7 +25,7 @@ import numpy as np
 from scipy.stats import binomtest
 
 from fourdvla.data.libero import RecordJob, record_all
-from fourdvla.eval import EvalSettings, evaluate_mvbench
+from fourdvla.eval import EvalSettings, evaluate_libero, evaluate_mvbench
 from fourdvla.model import FourDVLA
 from fourdvla.sim.cameras import TRAIN_AZIMUTHS, view_name
 from fourdvla.train import Recipe, get_recipe, train
@@ -56,6 +56,10 @@ class Recording:
             raise ValueError(f"views_per_trajectory: must be in 1..{len(self.pool)}")
         if len(self.pool) % self.views_per_trajectory:
             raise ValueError("views_per_trajectory: must divide the pool's size")
+
+    @property
+    def tasks(self) -> tuple[int, ...]:
+        return (self.task,)
 
     def views(self, trajectory: int) -> tuple[int, ...]:
         step = len(self.pool) // self.views_per_trajectory
@@ -161,26 +165,43 @@ def machine() -> dict:
     }
 
 
+ABLATED = "3d-ablated"  # the 3d arm's models tested without their spatial embedding
+
+
+def without_spatial_embedding(model: Path) -> Path:
+    """A copy of a checkpoint with its spatial embedding removed (the test-time ablation)."""
+    path = model.parent / "model_no_spatial"
+    if not (path / "model.safetensors").exists():
+        FourDVLA.from_pretrained(model, spatial=False).save_pretrained(path)
+    return path
+
+
 @dataclass(frozen=True)
 class Run:
     """One model of an experiment: trained with ``recipe`` in ``out/runs/<train_dir>``, evaluated
-    from ``azimuths`` in ``out/eval/<eval_dir>``; ``facts`` go into its results file. A run of the
-    spatial arm also has an ``ablated`` results name: the same model tested with its spatial
-    embedding removed (does the model use the 3D input at all?)."""
+    in ``out/eval/<eval_dir>`` from ``azimuths`` (rig views), or, when None, from the model's
+    own LIBERO cameras on every task of the recording; ``facts`` go into its results file.
+
+    A run may have an ``ablated`` results name: the same model tested after ``ablate`` turned
+    its checkpoint into one without an input (the spatial embedding, the history): does the
+    model use that input at all?"""
 
     name: str
     recipe: Recipe
-    azimuths: tuple[int, ...]
+    azimuths: tuple[int, ...] | None
     facts: dict
     train_dir: str
     eval_dir: str
-
-    @property
-    def ablated(self) -> str | None:
-        return f"{ABLATED}_{self.name.split('_', 1)[1]}" if self.recipe.model["spatial"] else None
+    ablated: str | None = None
+    ablate: Callable[[Path], Path] = without_spatial_embedding
 
 
-ABLATED = "3d-ablated"  # the 3d arm's models tested without their spatial embedding
+def spatial_ablation(name: str, recipe: Recipe) -> str | None:
+    """The ablated results name of a spatial-arm run (``3d_level0_seed1`` ->
+    ``3d-ablated_level0_seed1``); None for a run without the embedding."""
+    return f"{ABLATED}_{name.split('_', 1)[1]}" if recipe.model["spatial"] else None
+
+
 LABELS = {
     "rgb": "RGB, no spatial embedding",
     "3d": "RGB-D, spatial tokens",
@@ -192,14 +213,6 @@ def shown_arms(arms, cells: dict) -> tuple[str, ...]:
     """The protocol's arms, and the ablation when any of its results exist."""
     ablated = any(key.split("/")[0] == ABLATED for key in cells)
     return (*arms, ABLATED) if ablated else tuple(arms)
-
-
-def without_spatial_embedding(model: Path) -> Path:
-    """A copy of a checkpoint with its spatial embedding removed (the test-time ablation)."""
-    path = model.parent / "model_no_spatial"
-    if not (path / "model.safetensors").exists():
-        FourDVLA.from_pretrained(model, spatial=False).save_pretrained(path)
-    return path
 
 
 def run_all(
@@ -214,8 +227,9 @@ def run_all(
     on_result: Callable[[], object] = lambda: None,
 ) -> None:
     """Record (once), train and evaluate every run whose results file is not there yet; with
-    ``ablate``, also test each spatial run's model without its embedding. ``on_result`` runs
-    after each results file is written (the summary is rewritten, so a part-run reads too)."""
+    ``ablate``, also test each run's ablated model (``Run.ablate``), where it has one.
+    ``on_result`` runs after each results file is written (the summary is rewritten, so a
+    part-run reads too)."""
     todo = [r for r in runs if folder.load(r.name) is None]
     if todo:
         record(recording, out / "episodes", workers, progress)
@@ -237,17 +251,17 @@ def run_all(
     for run in runs if ablate else ():
         if run.ablated is None or folder.load(run.ablated) is not None:
             continue
-        model = out / "runs" / run.train_dir / "model"
+        ablated_model = run.ablate(out / "runs" / run.train_dir / "model")
         counts = evaluate_run(
-            without_spatial_embedding(model),
-            out / "eval" / f"{run.eval_dir}_no_spatial",
+            ablated_model,
+            out / "eval" / f"{run.eval_dir}_{ablated_model.name.removeprefix('model_')}",
             run.azimuths,
             recording,
             evaluation,
             workers,
             progress,
         )
-        folder.save(run.ablated, {**run.facts, "arm": ABLATED} | counts)
+        folder.save(run.ablated, {**run.facts, "arm": run.ablated.split("_")[0]} | counts)
         on_result()
 
 
@@ -279,7 +293,8 @@ def evaluate_run(
     workers: int,
     progress: bool,
 ) -> dict:
-    """Evaluate a checkpoint from ``azimuths``; returns its counts per view."""
+    """Evaluate a checkpoint from ``azimuths`` (rig views; None: the model's own cameras on the
+    recording's tasks); returns its counts per view (``per_view``) or per task (``per_task``)."""
     settings = EvalSettings(
         checkpoint,
         out,
@@ -290,30 +305,27 @@ def evaluate_run(
         execute=evaluation.execute,
         antialias=recording.antialias,
     )
-    info = evaluate_mvbench(
-        settings,
-        azimuths=azimuths,
-        tasks=[recording.task],
-        init_states=evaluation.init_states,
-        seeds=(0,),
-        workers=workers,
-        progress=progress,
-    )
+    where = {"init_states": evaluation.init_states, "seeds": (0,), "workers": workers}
+    if azimuths is None:
+        info = evaluate_libero(settings, SUITE, recording.tasks, progress=progress, **where)
+    else:
+        info = evaluate_mvbench(settings, azimuths, recording.tasks, progress=progress, **where)
     if not info["overall"]["complete"]:
         raise RuntimeError(
             f"evaluation of {checkpoint} incomplete: {info['overall']['n_missing']} episodes did "
             f"not run ({'; '.join(info['overall']['worker_errors']) or 'no error reported'}); "
             "run the experiment again to finish them"
         )
-    per_view: dict[str, list[int]] = {}
+    groups: dict[str, list[int]] = {}
     for episode in info["per_episode"]:
-        counts = per_view.setdefault(episode["group"], [0, 0])
+        group = episode["group"] if azimuths is not None else f"task{episode['task']}"
+        counts = groups.setdefault(group, [0, 0])
         counts[0] += int(episode["success"])
         counts[1] += 1
     return {
-        "successes": sum(k for k, _ in per_view.values()),
-        "episodes": sum(n for _, n in per_view.values()),
-        "per_view": per_view,
+        "successes": sum(k for k, _ in groups.values()),
+        "episodes": sum(n for _, n in groups.values()),
+        "per_view" if azimuths is not None else "per_task": groups,
         "eval_s": info["overall"]["eval_s"],
     }
 
@@ -326,15 +338,15 @@ def interval(successes: int, episodes: int) -> tuple[float, float]:
     return (100 * ci.low, 100 * ci.high)
 
 
-def pooled(results: list[dict]) -> dict:
+def pooled(results: list[dict], by: str = "view") -> dict:
     """Success over several runs' episodes: the pooled rate with its interval, and the spread of
-    the per-seed and per-view rates (percent)."""
+    the per-seed rates and of the rates per view (or per ``by``: "task"), in percent."""
     k = sum(r["successes"] for r in results)
     n = sum(r["episodes"] for r in results)
     seeds = [100 * r["successes"] / r["episodes"] for r in results if r["episodes"]]
     views: dict[str, list[int]] = {}
     for r in results:
-        for view, (vk, vn) in r["per_view"].items():
+        for view, (vk, vn) in r[f"per_{by}"].items():
             total = views.setdefault(view, [0, 0])
             total[0] += vk
             total[1] += vn
@@ -348,8 +360,8 @@ def pooled(results: list[dict]) -> dict:
         "seeds": len(results),
         "seed_mean": float(np.mean(seeds)) if seeds else float("nan"),
         "seed_std": float(np.std(seeds)) if seeds else float("nan"),
-        "per_view": view_rates,
-        "view_std": float(np.std(list(view_rates.values()))) if view_rates else float("nan"),
+        f"per_{by}": view_rates,
+        f"{by}_std": float(np.std(list(view_rates.values()))) if view_rates else float("nan"),
     }
 
 

@@ -30,6 +30,7 @@ from fourdvla.experiments.common import (
     pooled,
     run_all,
     seeds_to_run,
+    spatial_ablation,
 )
 from fourdvla.sim.cameras import TEST_AZIMUTHS, view_name
 
@@ -67,18 +68,15 @@ def run_mvbench(
     """Run every (arm, seed) not yet in ``results``, of ``seeds`` only if given; then summarise
     all of them."""
     folder = ResultsFolder(results, protocol, "mvbench")
-    runs = [
-        Run(
-            run_name(arm, seed),
-            protocol.training.recipe(protocol.recording, arm, seed),
-            protocol.views,
-            {"arm": arm, "seed": seed},
-            train_dir=f"{run_name(arm, seed)}_nochaos",
-            eval_dir=f"mvbench_{run_name(arm, seed)}",
-        )
-        for seed in seeds_to_run(protocol, seeds)
-        for arm in protocol.arms
-    ]
+    runs = []
+    for seed in seeds_to_run(protocol, seeds):
+        for arm in protocol.arms:
+            name = run_name(arm, seed)
+            recipe = protocol.training.recipe(protocol.recording, arm, seed)
+            facts = {"arm": arm, "seed": seed}
+            train_dir, eval_dir = f"{name}_nochaos", f"mvbench_{name}"
+            ablated = spatial_ablation(name, recipe)
+            runs.append(Run(name, recipe, protocol.views, facts, train_dir, eval_dir, ablated))
     evaluation = protocol.evaluation
     rewrite = partial(summarise, protocol, folder)
     run_all(
