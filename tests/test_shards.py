@@ -1,5 +1,6 @@
 """Sharded conversion without the simulator: interruption, resume, checksums."""
 
+import numpy as np
 import pytest
 from test_data import make_episode
 
@@ -76,3 +77,35 @@ def test_new_sources_rebuild_their_shards_and_the_stream_reads_the_manifest(tmp_
     stream = ShardStream(tmp_path, processor, batch_size=4, shuffle_buffer=1)
     assert stream.episodes == {"shard-00000": ["a", "b"], "shard-00001": ["c"]}
     assert len(stream) == 3 and len(list(stream)) == 3  # 12 steps in batches of 4
+
+
+def test_a_batch_mixes_many_episodes():
+    """The issue's measurement: 1024 episodes of 100 steps, a shuffle buffer of 256, batches of
+    64. Reading episodes one after another gave 9.4 distinct episodes a batch (a uniform shuffle
+    of all samples: about 62); interleaving the stream's default 512 open episodes must come
+    near the uniform (measured: 60.2 on average, 54 at the least)."""
+    import inspect
+
+    from fourdvla.data.shards import ShardStream, interleaved, shuffled
+
+    open_episodes = inspect.signature(ShardStream).parameters["open_episodes"].default
+    lengths, batch, count = [100] * 1024, 64, 64 * 400
+    rng = np.random.default_rng(0)
+    order = list(shuffled(interleaved(lengths, rng, open_episodes), 256, count, rng))
+    distinct = [len({e for e, _ in order[i : i + batch]}) for i in range(0, count, batch)]
+    uniform = 1024 * (1 - (1 - 1 / 1024) ** batch)  # expected distinct of 64 uniform draws
+    assert np.mean(distinct) > 0.95 * uniform and min(distinct) > 50
+    # One episode at a time through the same buffer: the old order, far from mixed.
+    blocks = iter([(e, t) for e in rng.permutation(1024) for t in range(100)])
+    old = list(shuffled(blocks, 256, count, rng))
+    assert np.mean([len({e for e, _ in old[i : i + batch]}) for i in range(0, count, batch)]) < 15
+
+
+def test_interleaving_visits_every_step_once_per_pass():
+    from fourdvla.data.shards import interleaved
+
+    lengths = [3, 1, 0, 7, 5]
+    pairs = list(interleaved(lengths, np.random.default_rng(1), 2))
+    assert sorted(pairs) == [(e, t) for e, n in enumerate(lengths) for t in range(n)]
+    again = list(interleaved(lengths, np.random.default_rng(1), 2))
+    assert pairs == again  # deterministic given the generator: exact resume replays it

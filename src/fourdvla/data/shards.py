@@ -246,6 +246,38 @@ def verify(root: str | Path) -> list[str]:
     return problems
 
 
+def interleaved(lengths: list[int], rng: np.random.Generator, open_episodes: int):
+    """One pass over every step of episodes of ``lengths`` steps, as (episode, step) pairs: the
+    episodes in a random order, ``open_episodes`` of them open at once, each pair drawn from a
+    random open episode (its steps in a random order); an episode read to its end is replaced by
+    the next. So consecutive samples come from many episodes, and none repeats within a pass."""
+    order = iter(rng.permutation(len(lengths)).tolist())
+    reading: list[tuple[int, list[int]]] = []
+    while True:
+        while len(reading) < open_episodes and (e := next(order, None)) is not None:
+            reading.append((e, rng.permutation(lengths[e]).tolist()))
+        if not reading:
+            return
+        k = int(rng.integers(len(reading)))
+        e, steps = reading[k]
+        if steps:
+            yield e, steps.pop()
+        else:  # read to its end: drop it without leaving a gap
+            reading[k] = reading[-1]
+            reading.pop()
+
+
+def shuffled(source, buffer_size: int, count: int, rng: np.random.Generator):
+    """``count`` items of ``source`` through a shuffle buffer of ``buffer_size``: exactly
+    ``count`` are drawn, so within a pass of the source none repeats."""
+    buffer, drawn = [], 0
+    for _ in range(count):
+        while len(buffer) < buffer_size and drawn < count:
+            buffer.append(next(source))
+            drawn += 1
+        yield buffer.pop(int(rng.integers(len(buffer))))
+
+
 class ShardStream(torch.utils.data.IterableDataset):
     """Training batches from the complete shards of a sharded dataset, for one rank.
 
@@ -259,7 +291,10 @@ class ShardStream(torch.utils.data.IterableDataset):
         augment: random crops as ``EpisodeDataset``; rank / world_size: this process's place in
             the job (shards rank, rank + world_size, ...); seed: shuffling and augmentation.
         batch_size: samples per yielded batch (this rank's share of a step).
-        shuffle_buffer: samples mixed across episodes before they are batched.
+        open_episodes: episodes read at once, interleaved sample by sample (``interleaved``):
+            a batch mixes about this many episodes, not the few a buffer of consecutive
+            samples holds (WebDataset's shard shuffle plus sample shuffle).
+        shuffle_buffer: samples mixed before they are batched.
     """
 
     def __init__(
@@ -272,12 +307,18 @@ class ShardStream(torch.utils.data.IterableDataset):
         world_size: int = 1,
         seed: int = 0,
         batch_size: int = 1,
+        open_episodes: int = 512,
         shuffle_buffer: int = 256,
     ):
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is not in 0..{world_size - 1}")
-        if batch_size < 1:
-            raise ValueError(f"batch_size: must be >= 1, got {batch_size}")
+        for name, value in (
+            ("batch_size", batch_size),
+            ("open_episodes", open_episodes),
+            ("shuffle_buffer", shuffle_buffer),
+        ):
+            if value < 1:
+                raise ValueError(f"{name}: must be >= 1, got {value}")
         self.root = Path(root)
         shards = [s for s in read_manifest(self.root)["shards"] if s["complete"] and s["episodes"]]
         if len(shards) < world_size:
@@ -288,6 +329,7 @@ class ShardStream(torch.utils.data.IterableDataset):
         self.processor, self.augment, self.seed = processor, augment, seed
         self.rank, self.world_size = rank, world_size
         self.batch_size, self.shuffle_buffer = batch_size, shuffle_buffer
+        self.open_episodes = open_episodes
         # The manifest, not the folders, says what a shard holds: a shard reconverted from
         # other sources may still have files from before.
         self.episodes = {
@@ -352,12 +394,11 @@ class ShardStream(torch.utils.data.IterableDataset):
             reasons = sorted({reason for _, reason in self.skipped}) or ["no episodes"]
             raise ValueError(f"{self.root}: no usable episode for rank {self.rank}: {reasons}")
         mine = episodes[worker::workers] or episodes  # more workers than episodes: share them
+        indices = [datasets[shard].episode_indices(i) for shard, i in mine]
         rng = np.random.default_rng([self.seed, self._epoch, self.rank, worker])
         while True:  # repeat until the quota is met: ranks yield equal counts
-            for k in rng.permutation(len(mine)):
-                shard, i = mine[k]
-                for index in rng.permutation(np.asarray(datasets[shard].episode_indices(i))):
-                    yield shard, int(index)
+            for e, step in interleaved([len(r) for r in indices], rng, self.open_episodes):
+                yield mine[e][0], indices[e][step]
 
     def __iter__(self):
         info = torch.utils.data.get_worker_info()
@@ -369,15 +410,9 @@ class ShardStream(torch.utils.data.IterableDataset):
         for ds in datasets.values():
             ds.set_epoch(self._epoch)
         rng = np.random.default_rng([self.seed, self._epoch, self.rank, worker, 1])
-        # Exactly ``quota`` draws: within a pass over this worker's samples none repeats.
-        quota = batches * self.batch_size
-        buffer, batch, drawn = [], [], 0
         source = self._samples(worker, workers)
-        for _ in range(quota):
-            while len(buffer) < self.shuffle_buffer and drawn < quota:
-                buffer.append(next(source))
-                drawn += 1
-            shard, index = buffer.pop(int(rng.integers(len(buffer))))
+        batch = []
+        for shard, index in shuffled(source, self.shuffle_buffer, batches * self.batch_size, rng):
             batch.append(datasets[shard][index])
             if len(batch) == self.batch_size:
                 yield self.processor.collate(batch)
