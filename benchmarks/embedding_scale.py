@@ -1,0 +1,73 @@
+"""How large a trained model's spatial embedding E_S(P) is next to the vision features E(I) it is
+added to (``FourDVLA.spatial_tokens``): the mean over patches of ||E_S(p)|| / mean ||E(I)||, on
+samples of the run's own training data (its view pool and chaos). The embedding's last layer
+starts at zero, so this says how far training moved it; with ``--ablate`` results beside it, it
+helps read whether a model uses its 3D input.
+
+    python benchmarks/embedding_scale.py outputs/experiments/spatial/runs/3d_level0_seed0 ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fourdvla.data.chaos import FrameChaos
+from fourdvla.data.dataset import EpisodeDataset
+from fourdvla.model import FourDVLA
+
+
+def scale(run: Path, store: Path, samples: int) -> dict:
+    """Per-sample ratios for the run folder ``run`` (its ``model/`` and ``recipe.json``)."""
+    model = FourDVLA.from_pretrained(run / "model").eval()
+    if model.spatial_embedding is None:
+        raise ValueError(f"{run}: the model has no spatial embedding")
+    recipe = json.loads((run / "recipe.json").read_text())
+    chaos = FrameChaos(recipe["chaos_rotation_deg"], recipe["chaos_translation_m"], recipe["seed"])
+    data = EpisodeDataset(store, model.processor, view_pool=tuple(recipe["view_pool"]), chaos=chaos)
+    ratios = []
+    with torch.no_grad():
+        for i in np.linspace(0, len(data) - 1, samples).astype(int):
+            view = data[int(i)].current[0]
+            features = model.encode_images(view.pixels[None].to(model.dtype))[0]
+            embedding = model.spatial_embedding(view.points.reshape(-1, 3))[
+                view.point_mask.reshape(-1)
+            ]
+            ratios.append(float(embedding.norm(dim=-1).mean() / features.norm(dim=-1).mean()))
+    return {"run": run.name, "mean": float(np.mean(ratios)), "min": min(ratios), "max": max(ratios)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders of the 3d arm")
+    parser.add_argument("--store", type=Path, default=Path("outputs/experiments/spatial/episodes"))
+    parser.add_argument("--samples", type=int, default=20)
+    parser.add_argument("--out", type=Path, help="write the results as JSON here")
+    args = parser.parse_args()
+    rows = [scale(run, args.store, args.samples) for run in args.runs]
+    for r in rows:
+        print(f"{r['run']}: ||E_S|| / ||E(I)|| = {r['mean']:.3f} ({r['min']:.3f}-{r['max']:.3f})")
+    if args.out:
+        args.out.write_text(
+            json.dumps(
+                {
+                    "args": {
+                        **vars(args),
+                        "runs": [str(r) for r in args.runs],
+                        "store": str(args.store),
+                        "out": str(args.out),
+                    },
+                    "results": rows,
+                },
+                indent=2,
+            )
+            + "\n"
+        )
+
+
+if __name__ == "__main__":
+    main()
