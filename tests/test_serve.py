@@ -30,6 +30,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def open_session(url: str, **headers) -> str:
+    reply = httpx.post(url + "/sessions", headers=headers)
+    assert reply.status_code == 200, reply.text
+    return reply.json()["session_id"]
+
+
 class Running:
     """A real uvicorn server on a free loopback port, in a thread."""
 
@@ -151,7 +157,9 @@ def test_observed_frames_join_the_history(model, server, stream):
     assert any(np.abs(w - e).max() > 1e-4 for w, e in zip(without, expected, strict=True))
     http = httpx.post(
         f"{server.url}/act",
-        content=json_numpy.dumps({**stream[0], "session_id": "o", "observe": True}),
+        content=json_numpy.dumps(
+            {**stream[0], "session_id": open_session(server.url), "observe": True}
+        ),
         timeout=60,
     )
     assert http.status_code == 200 and json_numpy.loads(http.content)["observed"] is True
@@ -247,8 +255,9 @@ def test_http_act_with_sessions(server, stream, model):
 
     reference = FourDVLAPolicy(model)
     expected = [reference.step(o) for o in stream[:3]]
+    r1, r2 = open_session(server.url), open_session(server.url)
     for i, obs in enumerate(stream[:3]):
-        np.testing.assert_allclose(act(obs, session_id="r1")[:6], expected[i][:6], atol=1e-4)
+        np.testing.assert_allclose(act(obs, session_id=r1)[:6], expected[i][:6], atol=1e-4)
     # OpenVLA's flat form for a one-view model; a fresh session id starts a new episode.
     cam = stream[0]["cameras"]["agentview"]
     flat = {
@@ -258,17 +267,17 @@ def test_http_act_with_sessions(server, stream, model):
         "cam_to_base": cam["cam_to_base"],
         "instruction": stream[0]["instruction"],
     }
-    np.testing.assert_allclose(act(flat, session_id="r2")[:6], expected[0][:6], atol=1e-4)
+    np.testing.assert_allclose(act(flat, session_id=r2)[:6], expected[0][:6], atol=1e-4)
     np.testing.assert_allclose(
-        act(stream[0], session_id="r1", reset=True)[:6], expected[0][:6], atol=1e-4
+        act(stream[0], session_id=r1, reset=True)[:6], expected[0][:6], atol=1e-4
     )
     bad = httpx.post(server.url + "/act", content=json_numpy.dumps({"instruction": "x"}))
     assert bad.status_code == 400 and "needs 'cameras'" in bad.json()["error"]
     # A reset on its own, as on the websocket, then the episode starts again.
-    act(stream[1], session_id="r1")
-    reset = httpx.post(server.url + "/act", json={"session_id": "r1", "reset": True}, timeout=60)
+    act(stream[1], session_id=r1)
+    reset = httpx.post(server.url + "/act", json={"session_id": r1, "reset": True}, timeout=60)
     assert reset.status_code == 200 and reset.json() == {"reset": True}
-    np.testing.assert_allclose(act(stream[0], session_id="r1")[:6], expected[0][:6], atol=1e-4)
+    np.testing.assert_allclose(act(stream[0], session_id=r1)[:6], expected[0][:6], atol=1e-4)
 
 
 def test_http_malformed_arrays_are_bad_requests(server, stream):
@@ -313,10 +322,11 @@ def test_model_failures_are_answered_and_the_server_carries_on(model, stream, mo
     monkeypatch.setattr(batcher, "_forward", once("batch", batcher._forward))
 
     def act(obs, session):
-        body = json_numpy.dumps({**obs, "session_id": session})
+        body = json_numpy.dumps({**obs, "session_id": sessions[session]})
         return httpx.post(running.url + "/act", content=body, timeout=30)
 
     try:
+        sessions = {name: open_session(running.url) for name in "hg"}
         a = PolicyClient(port=running.config.port, timeout=30)
         # The encode after the first reply fails: the frame stays pending, the next step
         # encodes it, and the actions are the in-process ones (no history was lost).
@@ -330,13 +340,15 @@ def test_model_failures_are_answered_and_the_server_carries_on(model, stream, mo
         with ThreadPoolExecutor(2) as pool:
             ok, failed = sorted(pool.map(act, stream[:2], "hg"), key=lambda r: r.status_code)
         assert (ok.status_code, failed.status_code) == (200, 500), failed.text
-        assert "injected finish failure" in failed.text
+        # The reply names the kind of failure, not its internals (those go to the log).
+        assert "internal error (RuntimeError)" in failed.text
+        assert "injected" not in failed.text
         assert json_numpy.loads(ok.text)["server_timing"]["batch_size"] == 2
         assert act(stream[1], "h").status_code == act(stream[1], "g").status_code == 200
         np.testing.assert_allclose(a.infer(stream[3])["actions"], expected[3], atol=1e-5)
         # A whole batch fails: its request gets the error, later ones are served.
         faults["batch"] = 1
-        with pytest.raises(RuntimeError, match="injected batch failure"):
+        with pytest.raises(RuntimeError, match=r"internal error \(RuntimeError\)"):
             a.infer(stream[4])
         with PolicyClient(port=running.config.port, timeout=30) as b:
             np.testing.assert_allclose(b.infer(stream[0])["actions"], expected[0], atol=1e-5)

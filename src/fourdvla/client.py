@@ -11,10 +11,14 @@ server's reply dict (``actions``, ``server_timing``).
 
 from __future__ import annotations
 
+import contextlib
 import os
+import ssl
 import time
 
 from fourdvla.serve import wire
+
+MAX_REPLY_BYTES = 16 << 20  # a reply is a few actions and timings; the metadata a few KB
 
 
 class PolicyClient:
@@ -29,6 +33,10 @@ class PolicyClient:
             on a stuck server. On a timeout the connection is closed (a late reply would be read
             as the next request's) and ``TimeoutError`` raised; a new client starts a new
             episode. Raise it for a server whose first step compiles for long.
+        ca_file: PEM certificate(s) to trust for a wss:// server (say, its self-signed
+            certificate); None trusts the system's authorities.
+        max_reply_bytes: a larger reply closes the connection (error 1009) rather than being
+            buffered: the client trusts no server with its memory.
     """
 
     def __init__(
@@ -39,28 +47,41 @@ class PolicyClient:
         retries: int = 30,
         retry_wait: float = 1.0,
         timeout: float | None = 60.0,
+        ca_file: str | None = None,
+        max_reply_bytes: int = MAX_REPLY_BYTES,
     ):
         self.uri = host if host.startswith(("ws://", "wss://")) else f"ws://{host}"
         if port is not None and not host.startswith(("ws://", "wss://")):
             self.uri += f":{port}"
         self.api_key = api_key if api_key is not None else os.environ.get("FOURDVLA_API_KEY")
         self.timeout = timeout
+        self.max_reply_bytes = max_reply_bytes
+        self._ssl = ssl.create_default_context(cafile=ca_file) if ca_file else None
+        self._connection = contextlib.ExitStack()
         self._connect(retries, retry_wait)
 
     def _connect(self, retries: int, retry_wait: float) -> None:
-        from websockets.exceptions import InvalidStatus  # the client extra
+        from websockets.exceptions import InvalidHandshake  # the client extra
         from websockets.sync.client import connect
 
         headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
         last = None
         for _ in range(max(1, retries)):
             try:
-                self._ws = connect(
-                    self.uri, compression=None, max_size=None, additional_headers=headers
+                # Entered as a context manager, the one use of connect() that websockets >= 17.1
+                # does not deprecate; closed through the ExitStack.
+                self._ws = self._connection.enter_context(
+                    connect(
+                        self.uri,
+                        compression=None,
+                        max_size=self.max_reply_bytes,
+                        additional_headers=headers,
+                        ssl=self._ssl,
+                    )
                 )
                 self.metadata = self._receive()
                 return
-            except InvalidStatus as exc:  # refused (e.g. a wrong key): retrying will not help
+            except InvalidHandshake as exc:  # refused (a wrong key; TLS expected): final
                 raise ConnectionRefusedError(f"{self.uri}: {exc}") from None
             except OSError as exc:
                 last = exc
@@ -76,7 +97,7 @@ class PolicyClient:
         try:
             reply = self._ws.recv(timeout=self.timeout)
         except TimeoutError:
-            self._ws.close()
+            self.close()
             raise TimeoutError(
                 f"{self.uri}: no reply within {self.timeout} s; the connection is closed"
             ) from None
@@ -96,7 +117,7 @@ class PolicyClient:
             raise RuntimeError(f"{self.uri}: the server did not confirm the reset")
 
     def close(self) -> None:
-        self._ws.close()
+        self._connection.close()
 
     def __enter__(self):
         return self

@@ -77,6 +77,7 @@ class FourDVLAPolicy:
         self._timestep = 0
         self._queue: deque[np.ndarray] = deque()
         self.last_offsets = []
+        self._before_step = (self._frames.copy(), 0, [])
 
     @torch.no_grad()
     def act(self, observation: dict) -> np.ndarray:
@@ -110,9 +111,14 @@ class FourDVLAPolicy:
     def step(self, observation: dict) -> np.ndarray:
         """One observation -> one action (or chunk): ``finish(predict([prepare(obs)])[0])``."""
         sample = self.prepare(observation)
-        prediction = predict(self.model, [sample])[0]
+        try:
+            prediction = predict(self.model, [sample])[0]
+            actions = self.finish(prediction)
+        except Exception:
+            self.discard()
+            raise
         encode_pending(self.model, [self])
-        return self.finish(prediction)
+        return actions
 
     @torch.no_grad()
     def prepare(self, observation: dict) -> Sample:
@@ -122,19 +128,25 @@ class FourDVLAPolicy:
         cfg = self.config
         obs = validate_observation(observation, cfg.views)
         current = [self.processor.view(obs["cameras"][v], cfg.current_size) for v in cfg.views]
+        before = (self._frames.copy(), self._timestep, self.last_offsets)
         self._push(obs)
-
-        offsets = self._select()
-        self.last_offsets = offsets
-        # Cached frames carry vision features; uncached ones carry pixels the model re-encodes.
-        history = [self._frames[j].history for j in offsets[1:]]
-        return Sample(
-            input_ids=self.processor.prompt_ids(obs["instruction"], len(history)),
-            current=current,
-            history=history,
-            history_offsets=offsets[1:],
-            timestep=self._timestep,
-        )
+        self._before_step = before
+        try:
+            offsets = self._select()
+            self.last_offsets = offsets
+            # Cached frames carry vision features; uncached ones carry pixels the model
+            # re-encodes.
+            history = [self._frames[j].history for j in offsets[1:]]
+            return Sample(
+                input_ids=self.processor.prompt_ids(obs["instruction"], len(history)),
+                current=current,
+                history=history,
+                history_offsets=offsets[1:],
+                timestep=self._timestep,
+            )
+        except Exception:
+            self.discard()
+            raise
 
     @torch.no_grad()
     def observe(self, observation: dict) -> None:
@@ -149,6 +161,11 @@ class FourDVLAPolicy:
         frame = self._new_frame(obs["cameras"][self.config.views[0]])
         encode_pending(self.model, [self])  # normally done already, right after the last step
         self._frames.appendleft(frame)
+
+    def discard(self) -> None:
+        """Undo the last ``prepare`` (its step failed, or its client left before the reply): the
+        episode is as it was before, so a failed step leaves no frame in the history."""
+        self._frames, self._timestep, self.last_offsets = self._before_step
 
     def finish(self, prediction: np.ndarray) -> np.ndarray:
         """The model's (chunk, 7) normalised prediction -> the action(s) to execute."""

@@ -266,16 +266,34 @@ def add_serve(commands) -> None:
         "serve",
         "serve:serve_command",
         help="serve a checkpoint to robots (websocket + HTTP)",
+        allow_abbrev=False,  # else --api-key would pass as --api-key-file's abbreviation
     )
     sv.add_argument("checkpoint")
     sv.add_argument("--host", default="127.0.0.1")
     sv.add_argument("--port", type=int, default=8000)
     sv.add_argument(
-        "--api-key", help="required to bind a non-loopback address (or set FOURDVLA_API_KEY)"
+        "--api-key-file",
+        help="file holding the API key, required to bind a non-loopback address (or set "
+        "FOURDVLA_API_KEY; never on the command line, where ps shows it)",
     )
     sv.add_argument("--max-batch", type=int, default=8)
     sv.add_argument("--max-wait-ms", type=float, default=5.0)
     sv.add_argument("--max-message-mb", type=int, default=32)
     sv.add_argument("--max-image-side", type=int, default=2048)
+    sv.add_argument("--max-instruction-tokens", type=int, default=256)
+    sv.add_argument("--max-queue", type=int, default=64, help="steps waiting; then 503 / 1013")
+    sv.add_argument("--max-connections", type=int, default=128)
+    sv.add_argument("--max-http-sessions", type=int, default=64)
+    sv.add_argument("--request-timeout", type=float, default=30.0, help="seconds per step")
+    sv.add_argument("--ws-idle-timeout", type=float, default=300.0, help="seconds")
+    sv.add_argument("--shutdown-grace", type=float, default=10.0, help="seconds, on SIGTERM")
+    sv.add_argument(
+        "--allowed-origins",
+        default="",
+        help="comma-separated browser origins allowed (default: none; requests without an "
+        "Origin header, as robots send, are not affected)",
+    )
+    sv.add_argument("--tls-certfile", help="serve https / wss with this certificate (PEM)")
+    sv.add_argument("--tls-keyfile", help="the certificate's private key (PEM)")
     sv.add_argument("--device", default=None, help="e.g. cuda (default: where it loads)")
     sv.add_argument("--dtype", choices=["float32", "bfloat16"], default=None)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 
 import torch
 
@@ -12,16 +11,27 @@ from fourdvla.model import FourDVLA
 
 def serve_command(args: argparse.Namespace) -> int:
     """Serve a checkpoint over websocket (openpi protocol) and HTTP."""
-    from fourdvla.serve.server import ServeConfig, serve  # the serve extra: fastapi, json-numpy
+    from fourdvla.serve.config import ServeConfig, read_api_key  # the serve extra
+    from fourdvla.serve.server import serve  # the serve extra: fastapi, json-numpy
 
     config = ServeConfig(
         host=args.host,
         port=args.port,
-        api_key=args.api_key or os.environ.get("FOURDVLA_API_KEY"),
+        api_key=read_api_key(args.api_key_file),
         max_batch=args.max_batch,
         max_wait_ms=args.max_wait_ms,
         max_message_bytes=args.max_message_mb << 20,
         max_image_side=args.max_image_side,
+        max_instruction_tokens=args.max_instruction_tokens,
+        max_queue=args.max_queue,
+        max_connections=args.max_connections,
+        max_http_sessions=args.max_http_sessions,
+        request_timeout_s=args.request_timeout,
+        ws_idle_s=args.ws_idle_timeout,
+        shutdown_grace_s=args.shutdown_grace,
+        allowed_origins=tuple(o.strip() for o in args.allowed_origins.split(",") if o.strip()),
+        tls_certfile=args.tls_certfile,
+        tls_keyfile=args.tls_keyfile,
     )
     dtype = getattr(torch, args.dtype) if args.dtype else None
     serve(

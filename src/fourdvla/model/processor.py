@@ -33,6 +33,7 @@ from fourdvla.normalize import ActionNormalizer
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 ACTION_STATS_FILE = "action_stats.json"
+CACHED_INSTRUCTION_CHARS = 1024
 
 
 @dataclass
@@ -204,7 +205,8 @@ class FourDVLAProcessor:
         self._newline = self._encode("\n")
         self._mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
         self._std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
-        self._instruction_ids = lru_cache(maxsize=256)(self._instruction)
+        self._answer = self._encode(f"{IM_END}\n{IM_START}assistant\n")
+        self._cached_instruction_ids = lru_cache(maxsize=256)(self._instruction)
 
     @property
     def pad_token_id(self) -> int:
@@ -214,8 +216,23 @@ class FourDVLAProcessor:
     def _encode(self, text: str) -> list[int]:
         return self.tokenizer(text, add_special_tokens=False)["input_ids"]
 
+    def instruction_tokens(self, instruction: str) -> list[int]:
+        """The instruction's token ids, as plain text: a special token's spelling in it (say
+        ``<IMG_CONTEXT>``) is split into ordinary tokens, so no instruction can add an image
+        placeholder or end the user's turn."""
+        return self.tokenizer(instruction, add_special_tokens=False, split_special_tokens=True)[
+            "input_ids"
+        ]
+
     def _instruction(self, instruction: str) -> tuple[int, ...]:
-        return tuple(self._encode(f"{instruction}{IM_END}\n{IM_START}assistant\n"))
+        return tuple(self.instruction_tokens(instruction) + self._answer)
+
+    def _instruction_ids(self, instruction: str) -> tuple[int, ...]:
+        # Only short instructions are cached (256 of at most CACHED_INSTRUCTION_CHARS characters
+        # each), so the cache stays a few MB whatever the instructions.
+        if len(instruction) > CACHED_INSTRUCTION_CHARS:
+            return self._instruction(instruction)
+        return self._cached_instruction_ids(instruction)
 
     def view(
         self, camera: dict, size: tuple[int, int], box: tuple[int, int, int, int] | None = None

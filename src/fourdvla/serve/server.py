@@ -3,233 +3,71 @@
 - Websocket at ``/``, speaking the openpi policy-server protocol: on connect the server sends a
   msgpack metadata dict; each request is a msgpack observation (the project's contract, numpy
   arrays as in ``fourdvla.serve.wire``), each reply ``{"actions", "server_timing"}``; an error comes
-  back as a text frame, then the connection closes. A request ``{"reset": True}`` starts a new
-  episode on that connection (a new connection is one too); an observation with
+  back as a text frame, then the connection closes (1003 a bad request, 1013 the server is busy
+  or shutting down, 1011 a timeout or a failure in the model). A request ``{"reset": True}``
+  starts a new episode on that connection (a new connection is one too); an observation with
   ``"observe": True`` only joins the history (the steps that execute the rest of a predicted
-  chunk) and is answered ``{"observed": True, "server_timing"}``.
-- ``POST /act`` in the OpenVLA style (json-numpy), for scripts: the observation plus an optional
-  ``session_id`` (episode state per id), ``reset`` and ``observe``; the reply is
-  ``{"actions": ...}`` (or ``{"observed": true}``; a body with ``reset`` and no observation is
-  answered ``{"reset": true}``).
-- ``GET /healthz`` answers ``OK``, or 503 once the batcher has stopped.
+  chunk) and is answered ``{"observed": True, "server_timing"}``. A connection that closes while
+  its step runs cancels the step; one silent for ``ws_idle_s`` is closed.
+- ``POST /sessions`` opens an HTTP session and answers ``{"session_id"}``, a token only its
+  holder knows (``fourdvla.serve.sessions``). ``POST /act`` in the OpenVLA style (json-numpy),
+  for scripts: the observation plus ``session_id`` (without one, the step is a new episode and
+  nothing is kept), ``reset`` and ``observe``; the reply is ``{"actions": ...}`` (or
+  ``{"observed": true}``; a body with ``reset`` and no observation is answered
+  ``{"reset": true}``). A client that hangs up before the reply cancels its step.
+- ``GET /healthz`` (liveness) answers ``OK``, or 503 once the batcher has stopped; ``GET
+  /readyz`` (readiness) is 503 also while the model thread does not answer within
+  ``ready_timeout_s`` or the server is shutting down. No API documentation is served.
 
-Every websocket connection and every HTTP session id has its own ``FourDVLAPolicy``: its own
-window of frames, memory bank and cached history features. Steps that arrive together, from any
-sessions, are run as one batched forward pass (``max_batch``, ``max_wait_ms``). Bound to
-127.0.0.1 by default; any other address requires an API key, which every connection and request
-must present (``Authorization: Api-Key <key>``). Messages over ``max_message_bytes``, images
-over ``max_image_side`` pixels and observations that break the contract are answered with an
-error; they never disturb other sessions. A failure in the model (say, out of GPU memory) is an
-error reply to the requests it hit; the batcher carries on with the next ones.
+Every websocket connection and every HTTP session has its own ``FourDVLAPolicy``: its own window
+of frames, memory bank and cached history features. Steps that arrive together, from any
+sessions, are run as one batched forward pass (``fourdvla.serve.batcher``). What a request may
+cost is bounded before it is queued (``fourdvla.serve.limits``), and who may connect, and for how
+long, before it reaches the application (``fourdvla.serve.transport``); every limit is a field of
+``ServeConfig``. Errors name the request's problem, never the server's internals (those go to
+the log). On SIGTERM the steps in flight are answered (``shutdown_grace_s``), then it stops.
 """
 
 from __future__ import annotations
 
 import asyncio
-import hmac
+import contextlib
 import logging
-import queue
 import signal
 import threading
-import time
-import traceback
-from collections import OrderedDict, deque
 from collections.abc import Callable
-from concurrent.futures import Executor, Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from concurrent.futures import Executor
 
 import json_numpy  # writes the replies; the bodies are read strictly (wire.from_json)
-import numpy as np
 from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from fourdvla.observation import ACTION_DIM
-from fourdvla.policy import FourDVLAPolicy, encode_pending, predict
+from fourdvla.policy import FourDVLAPolicy
 from fourdvla.serve import wire
+from fourdvla.serve.batcher import Batcher, MainThreadExecutor, Unavailable, model_thread
+from fourdvla.serve.config import LOCAL_HOSTS, ServeConfig
+from fourdvla.serve.limits import Admission, BodyTooLarge, check_sizes
+from fourdvla.serve.limits import read_body as _read_body
+from fourdvla.serve.sessions import EvictedSession, HttpSessions, UnknownSession
+from fourdvla.serve.transport import Guard, uvicorn_config
 
-LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1"}
+__all__ = [
+    "LOCAL_HOSTS",
+    "Batcher",
+    "MainThreadExecutor",
+    "ServeConfig",
+    "check_sizes",
+    "create_app",
+    "metadata",
+    "model_thread",
+    "serve",
+]
 log = logging.getLogger(__name__)
 
 
-@dataclass(frozen=True)
-class ServeConfig:
-    """Server settings. ``api_key`` is required unless ``host`` is a loopback address."""
-
-    host: str = "127.0.0.1"
-    port: int = 8000
-    api_key: str | None = None
-    max_batch: int = 8
-    max_wait_ms: float = 5.0
-    max_message_bytes: int = 32 << 20
-    max_image_side: int = 2048
-    max_http_sessions: int = 64
-
-    def __post_init__(self):
-        if self.host not in LOCAL_HOSTS and not self.api_key:
-            raise ValueError(
-                f"host: binding {self.host!r} exposes the robot to the network; pass an API key "
-                "(--api-key or FOURDVLA_API_KEY)"
-            )
-        if self.max_batch < 1 or self.max_wait_ms < 0:
-            raise ValueError("max_batch must be >= 1 and max_wait_ms >= 0")
-
-
-def check_sizes(observation, limit: int) -> None:
-    """Refuse images larger than ``limit`` pixels on a side before any work is done."""
-    cameras = observation.get("cameras") if isinstance(observation, dict) else None
-    if not isinstance(cameras, dict):
-        return  # the contract check names the problem
-    for name, camera in cameras.items():
-        if not isinstance(camera, dict):
-            continue
-        for key in ("rgb", "depth"):
-            value = camera.get(key)
-            if isinstance(value, np.ndarray) and value.ndim >= 2 and max(value.shape[:2]) > limit:
-                raise ValueError(
-                    f"cameras[{name!r}][{key!r}]: {value.shape[0]}x{value.shape[1]} is over the "
-                    f"server's limit of {limit} pixels a side"
-                )
-
-
-class Batcher:
-    """Runs the steps of many sessions: those waiting together share one forward pass.
-
-    The model runs on its own thread (the main one under ``serve``), so the event loop keeps
-    serving connections meanwhile.
-    """
-
-    def __init__(
-        self,
-        model,
-        max_batch: int,
-        max_wait_ms: float,
-        executor: Executor | None = None,
-        keep_sizes: int = 1000,
-    ):
-        self.model = model
-        self.max_batch, self.max_wait = max_batch, max_wait_ms / 1e3
-        self.queue: asyncio.Queue | None = None
-        self.task: asyncio.Task | None = None  # held here: the loop keeps only a weak reference
-        self.executor = executor or model_thread()
-        # The sizes of the last ``keep_sizes`` batches (for tests and benchmarks), bounded as
-        # a server runs for days.
-        self.batch_sizes: deque[int] = deque(maxlen=keep_sizes)
-
-    @property
-    def alive(self) -> bool:
-        """False once the batching task has ended (it only ends when the server stops)."""
-        return self.task is None or not self.task.done()
-
-    async def step(self, policy, observation) -> tuple[np.ndarray, dict]:
-        if self.task is None:
-            self.queue = asyncio.Queue()
-            self.task = asyncio.get_running_loop().create_task(self._run())
-        if self.task.done():
-            raise RuntimeError("the policy server's batcher has stopped; see the server's log")
-        future = asyncio.get_running_loop().create_future()
-        await self.queue.put((policy, observation, future, time.perf_counter()))
-        return await future
-
-    async def observe(self, policy, observation) -> dict:
-        """Take a frame into the session's history without predicting (chunk execution)."""
-        tick = time.perf_counter()
-        await asyncio.get_running_loop().run_in_executor(self.executor, policy.observe, observation)
-        return {"observe_ms": 1e3 * (time.perf_counter() - tick)}
-
-    async def _run(self) -> None:
-        batch: list = []
-        try:
-            while True:
-                await self._gather(batch)
-                try:
-                    await self._serve(batch)
-                except Exception as exc:  # fail this batch, serve the next
-                    log.exception("a batch of %d steps failed", len(batch))
-                    _fail(batch, exc)
-                batch = []
-        finally:
-            # Cancelled (the server stops) or a BaseException: nobody may wait forever.
-            while not self.queue.empty():
-                batch.append(self.queue.get_nowait())
-            _fail(batch, RuntimeError("the policy server's batcher stopped"))
-
-    async def _gather(self, batch: list) -> None:
-        """Fill ``batch`` (the caller's, so that a cancelled gather loses no step)."""
-        loop = asyncio.get_running_loop()
-        batch.append(await self.queue.get())
-        # Everything already waiting (it queued while the model was busy) joins at once;
-        # then up to max_wait for more.
-        while len(batch) < self.max_batch and not self.queue.empty():
-            batch.append(self.queue.get_nowait())
-        deadline = loop.time() + self.max_wait
-        while len(batch) < self.max_batch and deadline > loop.time():
-            try:
-                batch.append(await asyncio.wait_for(self.queue.get(), deadline - loop.time()))
-            except TimeoutError:
-                break
-
-    async def _serve(self, batch: list) -> None:
-        loop = asyncio.get_running_loop()
-        results = await loop.run_in_executor(self.executor, self._forward, batch)
-        for (_, _, future, _), result in zip(batch, results, strict=True):
-            if future.done():
-                continue
-            if isinstance(result, Exception):
-                future.set_exception(result)
-            else:
-                future.set_result(result)
-        # The replies go out now; the new frames' history encodes (needed from each
-        # session's next step on) run meanwhile, batched, before the next batch.
-        policies = list({id(p): p for p, *_ in batch}.values())
-        try:
-            await loop.run_in_executor(self.executor, encode_pending, self.model, policies)
-        except Exception:  # e.g. out of GPU memory
-            # encode_pending stores features only once all are computed, so the frames stay
-            # pending: each session's next step encodes its own again (FourDVLAPolicy._push),
-            # and if that fails too, the error goes to that session's request.
-            log.exception("encoding the history frames of %d sessions failed", len(policies))
-
-    def _forward(self, batch) -> list:
-        """Prepare each session's step (errors stay with their session), one forward, finish."""
-        tick = time.perf_counter()
-        results: list = [None] * len(batch)
-        samples, owners = [], []
-        for i, (policy, observation, _, _) in enumerate(batch):
-            try:
-                samples.append(policy.prepare(observation))
-                owners.append(i)
-            except Exception as exc:  # noqa: BLE001 - the error goes back to that client only
-                results[i] = exc
-        prepared = time.perf_counter()
-        if samples:
-            try:
-                predictions = predict(self.model, samples)
-            except Exception as exc:  # noqa: BLE001
-                predictions = [exc] * len(samples)
-            done = time.perf_counter()
-            for i, prediction in zip(owners, predictions, strict=True):
-                if isinstance(prediction, Exception):
-                    results[i] = prediction
-                    continue
-                timing = {
-                    "infer_ms": 1e3 * (done - prepared),
-                    "prepare_ms": 1e3 * (prepared - tick),
-                    "queue_ms": 1e3 * (tick - batch[i][3]),
-                    "batch_size": len(samples),
-                }
-                try:
-                    results[i] = (batch[i][0].finish(prediction), timing)
-                except Exception as exc:  # noqa: BLE001 - that request's error only
-                    results[i] = exc
-            self.batch_sizes.append(len(samples))
-        return results
-
-
-def _fail(batch: list, exc: BaseException) -> None:
-    """Answer the steps of ``batch`` still waiting with ``exc``."""
-    for _, _, future, _ in batch:
-        if not future.done():
-            future.set_exception(exc)
+class ClientGone(Exception):
+    """The HTTP client hung up before its reply."""
 
 
 def metadata(model) -> dict:
@@ -252,51 +90,36 @@ def metadata(model) -> dict:
     }
 
 
-def model_thread() -> ThreadPoolExecutor:
-    """One thread for the model (tests and embedding; ``serve`` runs it on the main thread)."""
-    return ThreadPoolExecutor(max_workers=1, thread_name_prefix="fourdvla-model")
-
-
-class MainThreadExecutor(Executor):
-    """Runs the submitted calls, one at a time, on the thread that calls ``run_until``.
-
-    ``serve`` gives the model the main thread: on CPU a step took about three times as long on
-    any other thread here (``benchmarks/model_thread.py``: 29.3 ms against 86.8 ms with two
-    OpenMP threads on two cores; equal with one OpenMP thread).
-    """
-
-    def __init__(self):
-        self._calls: queue.SimpleQueue = queue.SimpleQueue()
-
-    def submit(self, fn, /, *args, **kwargs) -> Future:
-        future: Future = Future()
-        self._calls.put((future, fn, args, kwargs))
-        return future
-
-    def run_until(self, done: Callable[[], bool], poll_s: float = 0.1) -> None:
-        """Run calls as they come until ``done()`` (checked every ``poll_s`` when idle)."""
-        while not done():
-            try:
-                future, fn, args, kwargs = self._calls.get(timeout=poll_s)
-            except queue.Empty:
-                continue
-            if not future.set_running_or_notify_cancel():
-                continue
-            try:
-                future.set_result(fn(*args, **kwargs))
-            except BaseException as exc:  # noqa: BLE001 - handed to the awaiting request
-                future.set_exception(exc)
-
-
 def create_app(model, config: ServeConfig, executor: Executor | None = None):
     """The FastAPI application serving ``model``, run on ``executor`` (the thread that loaded it;
     see ``serve``). (FastAPI reads the endpoints' annotations, so ``Request`` and ``WebSocket``
     are imported at module level.)"""
-    app = FastAPI(title="fourdvla policy server")
-    batcher = Batcher(model, config.max_batch, config.max_wait_ms, executor)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app):
+        app.state.loop = asyncio.get_running_loop()  # for the shutdown, from the main thread
+        yield
+
+    app = FastAPI(
+        title="fourdvla policy server",
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
+        lifespan=lifespan,
+    )
+    app.add_middleware(Guard, config=config)
+    batcher = Batcher(
+        model,
+        config.max_batch,
+        config.max_wait_ms,
+        executor,
+        max_queue=config.max_queue,
+        timeout_s=config.request_timeout_s,
+    )
+    admission = Admission(model.processor, config)
+    sessions = HttpSessions(model, config.max_http_sessions, config.session_idle_s)
     info = metadata(model)
-    sessions = _HttpSessions(model, config.max_http_sessions)
-    app.state.batcher = batcher
+    app.state.batcher, app.state.sessions = batcher, sessions
 
     @app.get("/healthz")
     async def healthz():
@@ -304,123 +127,199 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
             return PlainTextResponse("the batcher has stopped", status_code=503)
         return PlainTextResponse("OK")
 
+    @app.get("/readyz")
+    async def readyz():
+        reason = await _not_ready(batcher, config.ready_timeout_s)
+        if reason:
+            return PlainTextResponse(reason, status_code=503)
+        return PlainTextResponse("ready")
+
     @app.websocket("/")
     async def websocket(ws: WebSocket):
-        if not _authorised(config, ws.headers):
-            await ws.close(code=1008, reason="missing or wrong API key")
-            return
         await ws.accept()
         await ws.send_bytes(wire.pack(info))
-        await _websocket_episode(ws, FourDVLAPolicy(model), batcher, config)
+        await _websocket_episode(ws, FourDVLAPolicy(model), batcher, admission, config)
+
+    @app.post("/sessions")
+    async def open_session():
+        try:
+            return JSONResponse({"session_id": sessions.open()})
+        except Unavailable as exc:
+            return JSONResponse({"error": str(exc)}, status_code=503)
 
     @app.post("/act")
     async def act(request: Request):
-        if not _authorised(config, request.headers):
-            return JSONResponse({"error": "missing or wrong API key"}, status_code=401)
-        size = int(request.headers.get("content-length") or 0)
-        if size > config.max_message_bytes:
-            return JSONResponse(
-                {"error": f"body of {size} bytes is over the limit"}, status_code=413
-            )
         try:
-            return await _act(await request.body(), sessions, batcher, config)
+            body = await _read_body(request, config.max_message_bytes, config.body_timeout_s)
+            payload, observation = await admission(
+                wire.from_json, body, lambda p: _from_http(p, model.config.views)
+            )
+            session = sessions.get(payload["session_id"]) if "session_id" in payload else None
+            reply = await _unless_client_leaves(
+                request, _act(payload, observation, session, batcher)
+            )
+            return Response(json_numpy.dumps(reply), media_type="application/json")
         except Exception as exc:  # noqa: BLE001 - a bad request is answered, never fatal
-            status = 400 if isinstance(exc, ValueError) else 500
-            return JSONResponse({"error": f"{type(exc).__name__}: {exc}"}, status_code=status)
+            return _http_error(exc)
 
     return app
 
 
-def _authorised(config: ServeConfig, headers) -> bool:
-    if not config.api_key:
-        return True
-    given = headers.get("authorization", "")
-    return hmac.compare_digest(given.encode(), f"Api-Key {config.api_key}".encode())
+async def _not_ready(batcher: Batcher, timeout_s: float) -> str | None:
+    if not batcher.alive:
+        return "the batcher has stopped"
+    if batcher.closing:
+        return "shutting down"
+    probe = asyncio.get_running_loop().run_in_executor(batcher.executor, lambda: None)
+    try:
+        await asyncio.wait_for(probe, timeout_s)
+    except TimeoutError:
+        return f"the model thread did not answer within {timeout_s:g} s"
+    return None
 
 
-async def _websocket_episode(ws: WebSocket, policy, batcher: Batcher, config: ServeConfig):
-    """Answer one websocket connection's messages until it closes or sends something wrong."""
-    while True:
-        try:
-            message = await ws.receive()
-        except WebSocketDisconnect:
-            return
-        if message["type"] == "websocket.disconnect":
-            return
-        try:
-            data = message.get("bytes")
-            if data is None:
-                raise wire.WireError("expected a binary msgpack message, got text")
-            observation = wire.unpack(data, config.max_message_bytes)
-            if isinstance(observation, dict) and observation.get("reset"):
-                policy.reset()
-                if "cameras" not in observation:
-                    await ws.send_bytes(wire.pack({"reset": True}))
-                    continue
-            check_sizes(observation, config.max_image_side)
-            if isinstance(observation, dict) and observation.get("observe"):
-                timing = await batcher.observe(policy, observation)
-                await ws.send_bytes(wire.pack({"observed": True, "server_timing": timing}))
-                continue
-            actions, timing = await batcher.step(policy, observation)
-            await ws.send_bytes(wire.pack({"actions": actions, "server_timing": timing}))
-        except Exception as exc:  # noqa: BLE001 - errors go to this client; others carry on
-            text = f"{type(exc).__name__}: {exc}"
-            if not isinstance(exc, ValueError):
-                text += "\n" + traceback.format_exc(limit=3)
+def _error_text(exc: BaseException) -> tuple[str, int]:
+    """What a client is told of ``exc``, and the websocket close code: the request's problem,
+    never the server's internals (a traceback, a path, a device's state)."""
+    if isinstance(exc, ValueError):
+        return f"{type(exc).__name__}: {exc}", 1003
+    if isinstance(exc, Unavailable):
+        return f"Unavailable: {exc}", 1013
+    if isinstance(exc, TimeoutError):
+        return f"TimeoutError: {exc}", 1011
+    log.error("a request failed", exc_info=exc)
+    return f"internal error ({type(exc).__name__}); see the server's log", 1011
+
+
+HTTP_STATUS = [  # the first that matches; ValueError after its subclass BodyTooLarge
+    (BodyTooLarge, 413),
+    (ValueError, 400),
+    (UnknownSession, 404),
+    (EvictedSession, 410),
+    (Unavailable, 503),
+    (TimeoutError, 504),
+]
+
+
+def _http_error(exc: Exception) -> Response:
+    if isinstance(exc, ClientGone):
+        return Response(status_code=499)  # nginx's "client closed request"; nobody reads it
+    status = next((code for kind, code in HTTP_STATUS if isinstance(exc, kind)), 500)
+    if isinstance(exc, (UnknownSession, EvictedSession)):
+        reply = {"error": str(exc), "evicted": isinstance(exc, EvictedSession)}
+        return JSONResponse(reply, status_code=status)
+    return JSONResponse({"error": _error_text(exc)[0]}, status_code=status)
+
+
+async def _websocket_reply(message: dict, policy, batcher: Batcher, admission) -> bytes:
+    """The reply to one websocket message; raises for a bad request or a failed step."""
+    data = message.get("bytes")
+    if data is None:
+        raise wire.WireError("expected a binary msgpack message, got text")
+    max_bytes = admission.config.max_message_bytes
+    _, observation = await admission(lambda d: wire.unpack(d, max_bytes), data)
+    if isinstance(observation, dict) and observation.get("reset"):
+        policy.reset()
+        if "cameras" not in observation:
+            return wire.pack({"reset": True})
+    if isinstance(observation, dict) and observation.get("observe"):
+        timing = await batcher.observe(policy, observation)
+        return wire.pack({"observed": True, "server_timing": timing})
+    actions, timing = await batcher.step(policy, observation)
+    return wire.pack({"actions": actions, "server_timing": timing})
+
+
+async def _websocket_episode(ws: WebSocket, policy, batcher: Batcher, admission, config):
+    """Answer one websocket connection's messages until it closes, falls silent for
+    ``ws_idle_s`` or sends something wrong. While a step runs the next message is already
+    awaited, so that a hang-up cancels the step (the session is gone with the connection)."""
+    received: asyncio.Task | None = None
+    try:
+        while True:
+            if received is None:
+                received = asyncio.ensure_future(ws.receive())
             try:
-                await ws.send_text(text)
-                await ws.close(code=1011 if not isinstance(exc, ValueError) else 1003)
-            except Exception:  # noqa: BLE001 - the client may be gone already
-                pass
-            return
+                message = await asyncio.wait_for(asyncio.shield(received), config.ws_idle_s)
+            except TimeoutError:
+                await _close(ws, f"idle for {config.ws_idle_s:g} s", 1001)
+                return
+            except Exception:  # noqa: BLE001 - the connection broke: nothing to answer
+                return
+            received = None
+            if message["type"] == "websocket.disconnect":
+                return
+            work = asyncio.ensure_future(_websocket_reply(message, policy, batcher, admission))
+            received = asyncio.ensure_future(ws.receive())
+            await asyncio.wait({work, received}, return_when=asyncio.FIRST_COMPLETED)
+            if not work.done() and _hung_up(received):
+                work.cancel()
+                return
+            try:
+                await ws.send_bytes(await work)
+            except Exception as exc:  # noqa: BLE001 - errors go to this client; others carry on
+                await _close(ws, *_error_text(exc))
+                return
+    except WebSocketDisconnect:
+        return
+    finally:
+        if received is not None:
+            received.cancel()
 
 
-class _HttpSessions:
-    """The policies of HTTP session ids; past ``limit`` the least recently used is dropped."""
-
-    def __init__(self, model, limit: int):
-        self.model, self.limit = model, limit
-        self._policies: OrderedDict[str, FourDVLAPolicy] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def get(self, session: str) -> FourDVLAPolicy:
-        with self._lock:
-            policy = self._policies.pop(session, None) or FourDVLAPolicy(self.model)
-            self._policies[session] = policy  # most recently used last
-            while len(self._policies) > self.limit:
-                self._policies.popitem(last=False)
-        return policy
+def _hung_up(received: asyncio.Task) -> bool:
+    """Whether a finished receive says the client has gone (a pipelined message: not)."""
+    if not received.done():
+        return False
+    return received.exception() is not None or received.result()["type"] == "websocket.disconnect"
 
 
-async def _act(
-    body: bytes, sessions: _HttpSessions, batcher: Batcher, config: ServeConfig
-) -> Response:
-    """The reply to one POST /act body; ValueError for a bad request."""
-    if len(body) > config.max_message_bytes:
-        raise ValueError(f"body of {len(body)} bytes is over the limit")
-    payload = wire.from_json(body)
+async def _close(ws: WebSocket, text: str, code: int) -> None:
+    try:
+        await ws.send_text(text)
+        await ws.close(code=code)
+    except Exception:  # noqa: BLE001 - the client may be gone already
+        pass
+
+
+async def _unless_client_leaves(request: Request, work):
+    """Await ``work``; cancel it and raise ClientGone if the client hangs up first."""
+    task = asyncio.ensure_future(work)
+
+    async def hang_up():
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+
+    gone = asyncio.ensure_future(hang_up())
+    try:
+        await asyncio.wait({task, gone}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        gone.cancel()
+    if not task.done():
+        task.cancel()
+        raise ClientGone
+    return task.result()
+
+
+async def _act(payload: dict, observation: dict | None, session, batcher: Batcher) -> dict:
+    """One POST /act: reset, observe or step the session (a one-off episode without one)."""
+    policy = session.policy if session is not None else FourDVLAPolicy(batcher.model)
+    async with session.lock if session is not None else contextlib.nullcontext():
+        if payload.get("reset"):
+            policy.reset()
+        if observation is None:
+            return {"reset": True}  # a reset on its own, as on websockets
+        if payload.get("observe"):
+            return {"observed": True, "server_timing": await batcher.observe(policy, observation)}
+        actions, timing = await batcher.step(policy, observation)
+        return {"actions": actions, "server_timing": timing}
+
+
+def _from_http(payload, views) -> dict | None:
+    """The contract observation of a /act body (None for a reset on its own): either the
+    contract's own form (``instruction`` + ``cameras``), or OpenVLA's flat form for one view
+    (``image`` plus ``depth``, ``K``, ``cam_to_base`` and ``instruction``)."""
     if not isinstance(payload, dict):
         raise ValueError("body must be a JSON object")
-    policy = sessions.get(str(payload.get("session_id", "default")))
-    if payload.get("reset"):
-        policy.reset()
-        if "cameras" not in payload and "image" not in payload:
-            return JSONResponse({"reset": True})  # a reset on its own, as on websockets
-    observation = _from_http(payload, sessions.model.config.views)
-    check_sizes(observation, config.max_image_side)
-    if payload.get("observe"):
-        reply = {"observed": True, "server_timing": await batcher.observe(policy, observation)}
-    else:
-        actions, timing = await batcher.step(policy, observation)
-        reply = {"actions": actions, "server_timing": timing}
-    return Response(json_numpy.dumps(reply), media_type="application/json")
-
-
-def _from_http(payload: dict, views) -> dict:
-    """The contract observation from a /act body: either the contract's own form
-    (``instruction`` + ``cameras``), or OpenVLA's flat form for one view (``image`` plus
-    ``depth``, ``K``, ``cam_to_base`` and ``instruction``)."""
     if "cameras" in payload:
         return {k: payload[k] for k in ("instruction", "cameras", "state") if k in payload}
     if "image" in payload:
@@ -431,11 +330,14 @@ def _from_http(payload: dict, views) -> dict:
             if key in payload:
                 camera[key] = payload[key]
         return {"instruction": payload.get("instruction"), "cameras": {views[0]: camera}}
+    if payload.get("reset"):
+        return None
     raise ValueError("body: needs 'cameras' (or 'image' for a one-view model) and 'instruction'")
 
 
 def serve(load_model: Callable[[], object], config: ServeConfig) -> None:
-    """Load the model with ``load_model()`` and serve it until interrupted (Ctrl-C, SIGTERM).
+    """Load the model with ``load_model()`` and serve it until SIGTERM (drained: the steps in
+    flight are answered within ``shutdown_grace_s``, new ones refused) or Ctrl-C (at once).
 
     The main thread loads the model and then runs every forward pass and history encode
     (``MainThreadExecutor``); the HTTP / websocket server runs its event loop on a second thread.
@@ -444,19 +346,30 @@ def serve(load_model: Callable[[], object], config: ServeConfig) -> None:
 
     model = load_model()
     executor = MainThreadExecutor()
-    server = uvicorn.Server(
-        uvicorn.Config(
-            create_app(model, config, executor),
-            host=config.host,
-            port=config.port,
-            ws_max_size=config.max_message_bytes,
-            log_level="info",
-        )
-    )
+    app = create_app(model, config, executor)
+    batcher = app.state.batcher
+    server = uvicorn.Server(uvicorn_config(app, config, timeout_graceful_shutdown=2))
     http = threading.Thread(target=server.run, name="fourdvla-http", daemon=True)
 
-    def stop(*_):
+    async def drain():
+        batcher.closing = True
+        try:
+            async with asyncio.timeout(config.shutdown_grace_s):
+                await batcher.idle()
+        except TimeoutError:
+            log.warning("%d requests still in flight after the grace period", batcher.in_flight)
         server.should_exit = True
+
+    def stop(*_):
+        loop = getattr(app.state, "loop", None)
+        if loop is None or batcher.closing:  # not started yet, or a second SIGTERM: now
+            server.should_exit = True
+        else:
+
+            def start_draining():
+                app.state.drain = loop.create_task(drain())  # held: the loop keeps weak refs
+
+            loop.call_soon_threadsafe(start_draining)
 
     signal.signal(signal.SIGTERM, stop)
     http.start()
@@ -465,5 +378,5 @@ def serve(load_model: Callable[[], object], config: ServeConfig) -> None:
     except KeyboardInterrupt:
         pass
     finally:
-        stop()
-        http.join(timeout=10)
+        server.should_exit = True
+        http.join(timeout=config.shutdown_grace_s + 5)

@@ -8,6 +8,12 @@ boolean dtypes (object, void and other kinds would read pointers or arbitrary re
 buffer), data length equal to shape x itemsize, bounded sizes and nesting. Anything else is a
 ``WireError`` (a ValueError), never a crash. Needs only numpy and msgpack (no torch).
 
+The objects one message can create are bounded too (a byte of msgpack can be an empty map, a
+Python dict of 64 bytes): an observation is a handful of nested maps (the message, ``cameras``,
+one map per camera, one per array) and short lists (array shapes), so a message may hold at most
+``MAX_CONTAINERS`` maps and lists of ``MAX_ITEMS`` entries each, and strings of
+``MAX_STR_BYTES``. Decoding stops at the first container over the budget.
+
 ``from_json`` decodes the HTTP bodies of ``POST /act`` (json-numpy's arrays,
 ``{"__numpy__": base64, "dtype": str, "shape": list}``) with the same checks.
 """
@@ -24,6 +30,11 @@ import numpy as np
 
 ALLOWED_KINDS = "biuf"  # bool, signed and unsigned integers, floats
 MAX_DIMS = 8
+# An observation of 8 cameras is about 60 maps and lists; the limits leave room for a state
+# vector sent as a list and any extra keys, and bound a message to ~64K Python objects.
+MAX_CONTAINERS = 256
+MAX_ITEMS = 256
+MAX_STR_BYTES = 64 << 10
 
 
 class WireError(ValueError):
@@ -104,18 +115,46 @@ def _decode(obj: dict):
     }
 
 
+class _Budget:
+    """Counts the maps and lists decoded so far; WireError past ``MAX_CONTAINERS``."""
+
+    def __init__(self):
+        self.left = MAX_CONTAINERS
+
+    def spend(self) -> None:
+        self.left -= 1
+        if self.left < 0:
+            raise WireError(f"message has over {MAX_CONTAINERS} maps and lists")
+
+    def map(self, obj: dict):
+        self.spend()
+        return _decode(obj)
+
+    def list(self, obj: list):
+        self.spend()
+        return obj
+
+
 def unpack(data: bytes, max_bytes: int = 64 << 20):
-    """Decode one message; WireError on anything malformed or larger than ``max_bytes``."""
+    """Decode one message; WireError on anything malformed, larger than ``max_bytes`` or over
+    the container limits."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise WireError("expected a binary message")
     if len(data) > max_bytes:
         raise WireError(f"message of {len(data)} bytes is over the limit of {max_bytes}")
+    budget = _Budget()
     try:
         return msgpack.unpackb(
             bytes(data),
-            object_hook=_decode,
+            object_hook=budget.map,
+            list_hook=budget.list,
             raw=False,
             strict_map_key=False,
+            max_map_len=MAX_ITEMS,
+            max_array_len=MAX_ITEMS,
+            max_str_len=MAX_STR_BYTES,
+            max_bin_len=max_bytes,
+            max_ext_len=0,  # no extension types: nothing in the protocol uses them
         )
     except WireError:
         raise
@@ -146,7 +185,14 @@ def _decode_json(obj: dict):
 def from_json(body: bytes | str):
     """Decode a json-numpy body (as ``json_numpy.dumps`` writes it) with ``unpack``'s checks;
     WireError on anything malformed (json_numpy's own decoder accepts any dtype, and some
-    malformed arrays make it raise SyntaxError or KeyError)."""
+    malformed arrays make it raise SyntaxError or KeyError) or over the container limits."""
+    raw = body.encode() if isinstance(body, str) else bytes(body)
+    # The json module has no limits, so count before parsing: every object or array opens with a
+    # bracket and every further item follows a comma (those inside strings count too, which only
+    # errs on the safe side; json-numpy's base64 data has neither).
+    containers = raw.count(b"{") + raw.count(b"[")
+    if containers > MAX_CONTAINERS or raw.count(b",") > MAX_CONTAINERS * MAX_ITEMS:
+        raise WireError(f"body has over {MAX_CONTAINERS} objects and arrays")
     try:
         return json.loads(body, object_hook=_decode_json)
     except WireError:
