@@ -64,6 +64,7 @@ class FourDVLAPolicy:
         """
         self.model = model.eval()
         self.config = model.config
+        self.needs = model.config.data_needs()  # window and k as the sampler reads them
         self.processor = model.processor
         self.cache_history = cache_history
         self.phi = phi
@@ -73,7 +74,7 @@ class FourDVLAPolicy:
 
     def reset(self) -> None:
         """Start a new episode: forget all frames and the actions still queued."""
-        self._frames: deque[_Frame] = deque(maxlen=self.config.window)
+        self._frames: deque[_Frame] = deque(maxlen=self.needs.window)
         self._timestep = 0
         self._queue: deque[np.ndarray] = deque()
         self.last_offsets = []
@@ -94,7 +95,7 @@ class FourDVLAPolicy:
 
     def _new_frame(self, camera: dict) -> _Frame:
         history = None
-        if self.config.num_frames > 1:
+        if self.needs.num_frames > 1:
             history = self.processor.view(camera, self.config.history_size)
         phi = (self.phi or thumbnail_phi)(camera["rgb"])
         pending = history is not None and self.cache_history
@@ -105,7 +106,7 @@ class FourDVLAPolicy:
 
     def _select(self) -> list[int]:
         # The window holds the newest frame first, as history_offsets reads it.
-        return history_offsets(self.config.data_needs(), np.stack([f.phi for f in self._frames]))
+        return history_offsets(self.needs, np.stack([f.phi for f in self._frames]))
 
     @torch.no_grad()
     def step(self, observation: dict) -> np.ndarray:

@@ -121,12 +121,20 @@ def history_offsets(needs: DataNeeds, recent_phi: np.ndarray) -> list[int]:
     """The offsets kept at step t by the model's sampler, 0 first: the one choice the training
     dataset and the streaming policy both make, so training and inference see alike histories.
 
+    "mbs" runs Algorithm 1 on the phi features; "uniform" and the per-frame compressors ("grid",
+    "qformer") spread k offsets evenly over the window (k = n gives every frame, as the paper's
+    Grid Pooling does); "adaptive" passes every frame of the window (the model drops the
+    redundant ones, keeping at most k - 1), or none when k = 1; "single" has a window of one
+    frame (``FourDVLAConfig.data_needs``), so only offset 0.
+
     Args:
         needs: the model's ``DataNeeds`` (sampler, window, num_frames).
         recent_phi: (m, d) phi features of the episode's frames up to t, newest first (row j is
             frame t - j); the window is the first ``min(m, needs.window)`` rows.
     """
     n = min(len(recent_phi), needs.window)
-    if needs.sampler == "uniform":
+    if needs.sampler in ("uniform", "grid", "qformer"):
         return uniform_sample(n, needs.num_frames)
+    if needs.sampler == "adaptive":
+        return list(range(n)) if needs.num_frames > 1 else [0]
     return memory_bank_sample(recent_phi[:n], needs.num_frames)

@@ -10,7 +10,9 @@ import json
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
-SAMPLERS = ("mbs", "uniform")
+# The history samplers of the paper's tables: MBS, its baselines, and the video-style
+# compressors of the appendix's frame sampling ablations (docs/ablations.md).
+SAMPLERS = ("mbs", "uniform", "single", "grid", "qformer", "adaptive")
 TEMPORAL_ENCODINGS = ("concat", "additive", "sinusoidal", "absolute", "none")
 
 # InternViT-300M-448px-V2_5, the vision tower of InternVL2.5 (1B/2B/4B) and InternVL3 (1B/2B).
@@ -109,7 +111,8 @@ class DataNeeds:
         current_size / history_size: (height, width) in pixels of the current views and of the
             history frames.
         window: frames t, t-1, ..., t-window+1 the sampler chooses from; num_frames: k, the
-            frames kept, the current one included; sampler: "mbs" or "uniform".
+            frames kept, the current one included; sampler: one of ``SAMPLERS``. With
+            "single" both are 1: no history frame is loaded, cached or encoded.
         chunk: action targets a_t .. a_{t+chunk-1}.
         crop_area: fraction of the image's area each view is cropped to (random box in
             training, centre box at inference).
@@ -137,7 +140,18 @@ class FourDVLAConfig:
         current_size / history_size: (height, width) in pixels the current views and the history
             frames are resized to; multiples of 28 (patch 14, pixel-shuffle 2).
         window: temporal window n in frames; num_frames: k, frames kept including the current one.
-        sampler: "mbs" (memory bank sampling over thumbnail phi features) or "uniform".
+        sampler: how history is read (docs/ablations.md): "mbs" (memory bank sampling over
+            thumbnail phi features, the paper's), "uniform" (k evenly spaced frames), "single"
+            (no history: n and k are not used), "grid" (uniform k, each history frame pooled to
+            grid_size^2 tokens plus grid_queries learned context tokens, LLaMA-VID), "qformer"
+            (uniform k, each history frame read by qformer_queries learned queries in
+            qformer_layers cross-attention layers) or "adaptive" (LongVU's adaptive pooling over
+            every frame of the window; k - 1 caps the history frames it keeps).
+        grid_size / grid_queries: Grid Pooling's content grid side and context tokens (2, 8).
+        qformer_queries / qformer_layers: the per-frame Q-Former's queries and layers (10, 2).
+        adaptive_frame_threshold / adaptive_token_threshold: Adaptive Pooling's cosine
+            similarity above which a frame (its mean token) or a token (at the same grid
+            position) is redundant with the last kept frame and dropped (0.99, 0.96).
         spatial: add the 3D embedding of the patch points (the spatial vision tokens).
         spatial_hidden / fourier_bands: the embedding MLP's width and its number of Fourier
             frequency bands (0 = raw coordinates).
@@ -164,6 +178,12 @@ class FourDVLAConfig:
     window: int = 20
     num_frames: int = 6
     sampler: str = "mbs"
+    grid_size: int = 2
+    grid_queries: int = 8
+    qformer_queries: int = 10
+    qformer_layers: int = 2
+    adaptive_frame_threshold: float = 0.99
+    adaptive_token_threshold: float = 0.96
     spatial: bool = True
     spatial_hidden: int = 256
     fourier_bands: int = 8
@@ -200,6 +220,7 @@ class FourDVLAConfig:
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: {getattr(self, name)!r} is not one of {allowed}")
+        self._check_history_compression()
         for name in ("chunk", "spatial_hidden", "head_hidden", "max_timestep"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
@@ -216,6 +237,18 @@ class FourDVLAConfig:
                 f"min_valid_fraction: must be in [0, 1], got {self.min_valid_fraction}"
             )
 
+    def _check_history_compression(self) -> None:
+        for name in ("grid_size", "qformer_queries", "qformer_layers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if self.grid_queries < 0:
+            raise ValueError(f"grid_queries: must be >= 0, got {self.grid_queries}")
+        for name in ("adaptive_frame_threshold", "adaptive_token_threshold"):
+            if not -1.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(
+                    f"{name}: a cosine similarity in [-1, 1], got {getattr(self, name)}"
+                )
+
     @property
     def patch_size(self) -> int:
         patch = self.internvl["vision_config"].get("patch_size", 14)
@@ -231,9 +264,23 @@ class FourDVLAConfig:
         step = self.patch_size * self.shuffle
         return (size[0] // step) * (size[1] // step)
 
+    def tokens_per_history_frame(self) -> int:
+        """Image placeholders one history frame takes in the prompt, its temporal token aside:
+        the frame's spatial vision tokens (64 at 224 x 224; for "adaptive" the most it keeps,
+        the model removes the slots of the tokens it drops), grid_size^2 + grid_queries for
+        "grid" (12), qformer_queries for "qformer" (10)."""
+        if self.sampler == "grid":
+            return self.grid_size**2 + self.grid_queries
+        if self.sampler == "qformer":
+            return self.qformer_queries
+        return self.tokens_per_image(self.history_size)
+
     def data_needs(self) -> DataNeeds:
         """The frames, sizes and action targets a sample of this model holds."""
-        return DataNeeds(**{f.name: getattr(self, f.name) for f in fields(DataNeeds)})
+        needs = {f.name: getattr(self, f.name) for f in fields(DataNeeds)}
+        if self.sampler == "single":  # no history: a window of the current frame alone
+            needs.update(window=1, num_frames=1)
+        return DataNeeds(**needs)
 
     @classmethod
     def from_preset(cls, name: str, **overrides) -> FourDVLAConfig:

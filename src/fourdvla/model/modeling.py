@@ -7,9 +7,11 @@ Data flow for one image (section 3.2 of the paper)::
            -> pixel shuffle (2 x 2 -> 1) -> projector P -> spatial vision tokens e^ST
 
 The LLM sees, per kept frame, an optional temporal token e^T = E_T(offset) followed by that
-frame's e^ST (section 3.3), then the instruction and a learned action query. A two-layer MLP on
-the query's last hidden state predicts [dx, dy, dz, droll, dpitch, dyaw, gripper logit] for each
-of ``chunk`` future steps, in normalised units (section 3.4).
+frame's e^ST (section 3.3), then the instruction and a learned action query. The sampler's
+history compressor, if any (``fourdvla.model.history``: Grid Pooling, a per-frame Q-Former,
+Adaptive Pooling), acts on a history frame's e^ST, after the projector, before E_T. A
+two-layer MLP on the query's last hidden state predicts [dx, dy, dz, droll, dpitch, dyaw,
+gripper logit] for each of ``chunk`` future steps, in normalised units (section 3.4).
 
 The wrapped backbone is transformers' ``InternVLModel`` (the body of
 ``InternVLForConditionalGeneration``): vision tower, pixel shuffle, projector and language model.
@@ -33,6 +35,13 @@ from safetensors.torch import load_file, save_file
 from transformers import AutoModel, InternVLConfig
 
 from fourdvla.model.configuration import FourDVLAConfig
+from fourdvla.model.history import (
+    adaptive_keep,
+    compact,
+    filled_slots,
+    history_compressor,
+    prune_blocks,
+)
 from fourdvla.model.processor import FourDVLAInputs, FourDVLAProcessor
 from fourdvla.model.tokenizer import build_offline_tokenizer
 from fourdvla.normalize import ActionNormalizer
@@ -159,6 +168,8 @@ class FourDVLA(nn.Module):
             if config.temporal != "none"
             else None
         )
+        heads = vlm.config.text_config.num_attention_heads
+        self.history_compressor = history_compressor(config, text_dim, heads)
         self.action_query = nn.Parameter(torch.randn(text_dim) * 0.02)
         self.action_head = nn.Sequential(
             nn.Linear(text_dim, config.head_hidden),
@@ -166,7 +177,12 @@ class FourDVLA(nn.Module):
             nn.Linear(config.head_hidden, config.chunk * ACTION_DIM),
         )
         dtype = next(vlm.parameters()).dtype
-        for module in (self.spatial_embedding, self.temporal_encoding, self.action_head):
+        for module in (
+            self.spatial_embedding,
+            self.temporal_encoding,
+            self.history_compressor,
+            self.action_head,
+        ):
             if module is not None:
                 module.to(dtype)
         self.action_query.data = self.action_query.data.to(dtype)
@@ -347,6 +363,29 @@ class FourDVLA(nn.Module):
             return list(torch.cat([code[:, None], tokens], dim=1))
         return list(tokens + code[:, None])
 
+    def _adaptive_pooling(
+        self, tokens: torch.Tensor, blocks: list[torch.Tensor], per_sample: list[int]
+    ) -> list[torch.Tensor]:
+        """Adaptive Pooling (``history.adaptive_keep``) on each sample's history frames: the
+        frame blocks, their dropped tokens (and a dropped frame's temporal token) removed.
+
+        The batch stays a batch: each sample's prompt has every slot of its window's frames,
+        the slots of dropped tokens are removed from its sequence and the batch is left-padded
+        again to its longest sequence (``history.compact``); a dropped frame leaves its empty
+        ``<img></img>`` tags, so the text around the images is the same whatever is dropped."""
+        cfg = self.config
+        keep = [
+            adaptive_keep(
+                frames,
+                cfg.adaptive_frame_threshold,
+                cfg.adaptive_token_threshold,
+                cfg.num_frames - 1,
+            )
+            for frames in tokens.split(per_sample)
+        ]
+        leading = 1 if cfg.temporal == "concat" else 0
+        return prune_blocks(blocks, torch.cat(keep), leading)
+
     def forward(self, inputs: FourDVLAInputs) -> FourDVLAOutput:
         cfg = self.config
         batch, views = inputs.current_pixels.shape[:2]
@@ -375,8 +414,12 @@ class FourDVLA(nn.Module):
                 inputs.history_points.to(device)[valid],
                 inputs.history_point_mask.to(device)[valid],
             )
+            if self.history_compressor is not None:
+                tokens = self.history_compressor(tokens)
             steps = step[:, None].expand_as(valid)[valid]
             history = self._frame_blocks(tokens, inputs.history_offsets.to(device)[valid], steps)
+            if cfg.sampler == "adaptive":
+                history = self._adaptive_pooling(tokens, history, valid.sum(dim=1).tolist())
 
         # The visual stream in prompt order: each sample's current views, then its history.
         per_sample = valid.sum(dim=1).tolist()
@@ -385,23 +428,30 @@ class FourDVLA(nn.Module):
             stream += current[b * views : (b + 1) * views]
             stream += history[h : h + per_sample[b]]
             h += per_sample[b]
+        lengths = [len(block) for block in stream]
         stream = torch.cat(stream, dim=0)
 
         input_ids = inputs.input_ids.to(device)
         embeds = self.vlm.get_input_embeddings()(input_ids)
         slots = input_ids == self.processor.image_token_id
+        attention_mask = inputs.attention_mask.to(device)
+        if cfg.sampler == "adaptive":  # each image block's unfilled slots are removed below
+            filled = filled_slots(slots, lengths)
+            keep, slots = ~slots | filled, filled
         if int(slots.sum()) != stream.shape[0]:
             raise ValueError(
                 f"input_ids: {int(slots.sum())} image placeholders for {stream.shape[0]} visual "
                 "tokens; build the prompt with processor.prompt_ids for the same frames"
             )
         embeds = embeds.masked_scatter(slots[..., None], stream.to(embeds.dtype))
+        if cfg.sampler == "adaptive":
+            embeds, attention_mask = compact(embeds, attention_mask, keep)
 
         query = self.action_query.to(embeds.dtype).expand(batch, 1, -1)
         embeds = torch.cat([embeds, query], dim=1)
         attention = torch.cat(
             [
-                inputs.attention_mask.to(device),
+                attention_mask,
                 torch.ones(batch, 1, dtype=torch.long, device=device),
             ],
             dim=1,

@@ -12,8 +12,9 @@ first, then the history frames in the order memory bank sampling kept them (newe
 
 Every bracketed slot is an ``<IMG_CONTEXT>`` placeholder that the model fills with embeddings:
 [T] is the temporal token (only with ``temporal="concat"``), the vision tokens are the spatial
-vision tokens of that image (256 at 448 x 448, 64 at 224 x 224). The action query is a learned
-embedding the model appends last; the head reads its hidden state.
+vision tokens of that image (256 at 448 x 448, 64 at 224 x 224; a history frame takes
+``config.tokens_per_history_frame()``, 12 with Grid Pooling, 10 with the Q-Former). The action
+query is a learned embedding the model appends last; the head reads its hidden state.
 """
 
 from __future__ import annotations
@@ -262,7 +263,7 @@ class FourDVLAProcessor:
         """Token ids of the prompt for the configured current views and ``num_history`` frames."""
         extra = 1 if self.config.temporal == "concat" else 0
         current = self.config.tokens_per_image(self.config.current_size) + extra
-        history = self.config.tokens_per_image(self.config.history_size) + extra
+        history = self.config.tokens_per_history_frame() + extra
         ids = list(self._user)
         for n in [current] * len(self.config.views) + [history] * num_history:
             ids += [self._image_start] + [self.image_token_id] * n + [self._image_end]
