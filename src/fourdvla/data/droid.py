@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fourdvla.data.droid_recordings import DroidError, depth_array, stereo_frames
+from fourdvla.data.droid_recordings import DroidError, check_serial, depth_array, stereo_frames
 from fourdvla.data.shards import plan_shards, run_sharded
 from fourdvla.data.stereo import StereoMatcher, stereo_depth
 from fourdvla.data.store import Episode
@@ -169,6 +169,12 @@ def read_raw_episode(folder: str | Path) -> RawEpisode:
     instruction = str(metadata.get("current_task") or "").strip()
     if not instruction:
         raise DroidError(f"{found[0].name}: no instruction (current_task)")
+    try:  # before any use: serials name the episode's video and depth files
+        serials = {
+            cam: check_serial(str(metadata[key])) for cam, key in METADATA_SERIAL_KEYS.items()
+        }
+    except DroidError as exc:
+        raise DroidError(f"{found[0].name}: {exc}") from None
     path = folder / "trajectory.h5"
     if not path.exists():
         raise DroidError("no trajectory.h5")
@@ -195,7 +201,6 @@ def read_raw_episode(folder: str | Path) -> RawEpisode:
         trajectory = Trajectory(ee_pose, gripper, seconds)
     except ValueError as exc:
         raise DroidError(f"trajectory.h5: {exc}") from None
-    serials = {cam: str(metadata[key]) for cam, key in METADATA_SERIAL_KEYS.items()}
     success = metadata.get("success")
     if success is None:  # the release files episodes under <lab>/success/ or <lab>/failure/
         parts = set(folder.parts)

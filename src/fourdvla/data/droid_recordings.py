@@ -3,13 +3,25 @@ processed release, its depth files (``recordings/depth``). See ``fourdvla.data.d
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 
+# A camera serial as the release writes it (ZED serials are digits), so one read from an
+# episode's metadata names a file in the episode's folder and never a path out of it.
+SERIAL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+
 
 class DroidError(ValueError):
     """A raw episode that cannot be converted; the message is the reason."""
+
+
+def check_serial(serial: str) -> str:
+    """``serial`` if it is a plain camera serial (``SERIAL``), else DroidError."""
+    if not isinstance(serial, str) or not SERIAL.fullmatch(serial):
+        raise DroidError(f"camera serial {str(serial)[:80]!r} is not a plain serial")
+    return serial
 
 
 def read_frames(path: Path, steps: np.ndarray, total: int) -> np.ndarray:
@@ -35,7 +47,7 @@ def stereo_frames(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Left and right images of the kept ``steps`` of an episode folder whose trajectory has
     ``total`` steps, (n, H, W, 3) each."""
-    folder = episode / "recordings" / "MP4"
+    folder, serial = episode / "recordings" / "MP4", check_serial(serial)
     pair = folder / f"{serial}-stereo.mp4"
     if pair.exists():
         both = read_frames(pair, steps, total)
@@ -62,7 +74,7 @@ def depth_array(
     when there is none."""
     import h5py  # the droid extra
 
-    path = episode / "recordings" / "depth" / f"{serial}.h5"
+    path = episode / "recordings" / "depth" / f"{check_serial(serial)}.h5"
     if not path.exists():
         return None
     try:

@@ -17,6 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from fourdvla.data.hdf5_checks import (
+    RefusedFile,
+    check_self_contained,
+    declared_shape,
+    text_attribute,
+)
+from fourdvla.durable import fsync_dir, replace_file, write_atomic
 from fourdvla.geometry import ROTATION_FORMATS
 from fourdvla.normalize import ActionStatistics
 from fourdvla.observation import ACTION_DIM, validate_calibration
@@ -146,28 +153,47 @@ class EpisodeReader:
             self._file = h5py.File(self.path, "r")
         except OSError as exc:
             raise EpisodeError(f"{self.path}: not a readable HDF5 file ({exc})") from None
-        f = self._file
-        found = f.attrs.get("format")
-        if found != EPISODE_FORMAT:
-            f.close()
-            raise EpisodeError(f"{self.path}: not a fourdvla episode (format {found!r})")
         try:
-            self.instruction = str(f.attrs["instruction"])
-            self.metadata = json.loads(f.attrs["metadata"])
+            self._read_header()
+        except BaseException:
+            self._file.close()
+            raise
+
+    def _read_header(self) -> None:
+        """Check the file before reading anything big, then read its per-episode arrays."""
+        f = self._file
+        found = text_attribute(f, "format")
+        if found != EPISODE_FORMAT:
+            raise EpisodeError(f"{self.path}: not a fourdvla episode (format {found!r})")
+        # From the file's own declarations: nothing is read before they agree.
+        try:  # an episode from elsewhere may point outside itself or declare what it lacks
+            check_self_contained(f)
+            steps = declared_shape(f, "actions", (ACTION_DIM,))[0]
+            declared_shape(f, "timestamps", (), steps)
+            if "proprio" in f:
+                declared_shape(f, "proprio", None, steps)
+            self.cameras = sorted(f["cameras"]) if hasattr(f.get("cameras"), "keys") else []
+            for name in self.cameras:
+                rgb = declared_shape(f, f"cameras/{name}/rgb", (None, None, 3), steps)
+                trailing = {"depth": rgb[1:3], "K": (3, 3), "cam_to_base": (4, 4), "phi": (None,)}
+                for key, shape in trailing.items():
+                    declared_shape(f, f"cameras/{name}/{key}", shape, steps)
+        except RefusedFile as exc:
+            raise EpisodeError(f"{self.path}: refused: {exc}") from None
+        if not self.cameras:
+            raise EpisodeError(f"{self.path}: truncated or incomplete (no cameras)")
+        self.instruction = text_attribute(f, "instruction")
+        try:
+            self.metadata = json.loads(text_attribute(f, "metadata") or "")
+        except ValueError:
+            self.metadata = None
+        if self.instruction is None or not isinstance(self.metadata, dict):
+            raise EpisodeError(f"{self.path}: attribute instruction or metadata missing or bad")
+        try:
             self.actions = f["actions"][:]
             self.timestamps = f["timestamps"][:]
-            self.cameras = sorted(f["cameras"])
-        except (KeyError, OSError) as exc:
+        except OSError as exc:
             raise EpisodeError(f"{self.path}: truncated or incomplete ({exc})") from None
-        steps = len(self.actions)
-        for name in self.cameras:
-            for key in ("rgb", "depth", "K", "cam_to_base", "phi"):
-                if key not in f[f"cameras/{name}"]:
-                    raise EpisodeError(f"{self.path}: cameras/{name}/{key} missing")
-                if len(f[f"cameras/{name}/{key}"]) != steps:
-                    raise EpisodeError(
-                        f"{self.path}: cameras/{name}/{key} length differs from actions ({steps})"
-                    )
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -227,13 +253,6 @@ class EpisodeReader:
         self.close()
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    """Write a small file so that readers see the old or the new one, never a part."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_episode(path: str | Path, episode: Episode) -> int:
     """Validate and write one episode atomically. Returns its size in bytes."""
     path = Path(path)
@@ -241,9 +260,7 @@ def write_episode(path: str | Path, episode: Episode) -> int:
     partial = path.with_name(path.name + ".partial")
     try:
         _write_h5(partial, episode)
-        with open(partial, "rb") as f:  # on disk before the rename, so the index never lies
-            os.fsync(f.fileno())
-        os.replace(partial, path)
+        replace_file(partial, path)  # on disk before the rename, so the index never lies
     finally:
         partial.unlink(missing_ok=True)
     return path.stat().st_size
@@ -280,6 +297,48 @@ def _write_h5(path: Path, episode: Episode) -> None:
             f.create_dataset(f"extras/{key}", data=value)
 
 
+def valid_name(name) -> bool:
+    """Whether ``name`` can name an episode: a file name in ``episodes/``, never a path (no
+    separator, no NUL) nor hidden (no leading dot, so neither ``.`` nor ``..``)."""
+    return (
+        isinstance(name, str)
+        and bool(name)
+        and not name.startswith(".")
+        and not any(c in name for c in "/\\\0")
+    )
+
+
+# What ``EpisodeStore._entry`` writes on each index line, and the types read back.
+INDEX_FIELDS = {"name": str, "steps": int, "instruction": str, "cameras": dict, "bytes": int}
+
+
+def _index_entry(entry, where: str) -> dict:
+    """A parsed index line, checked: a JSON object with ``INDEX_FIELDS``, a valid name,
+    counts >= 0 and [height, width] image sizes."""
+    if not isinstance(entry, dict):
+        raise EpisodeError(f"{where}: not an index entry (a JSON object)")
+    wrong = [
+        key
+        for key, kind in INDEX_FIELDS.items()
+        if not isinstance(entry.get(key), kind) or isinstance(entry.get(key), bool)
+    ]
+    if not wrong:
+        sizes = entry["cameras"].values()
+        if entry["steps"] < 0 or entry["bytes"] < 0:
+            wrong.append("steps or bytes (negative)")
+        if not all(isinstance(s, list) and len(s) == 2 and _counts(s) for s in sizes):
+            wrong.append("cameras (not [height, width] sizes)")
+    if wrong:
+        raise EpisodeError(f"{where}: index entry with missing or malformed {', '.join(wrong)}")
+    if not valid_name(entry["name"]):
+        raise EpisodeError(f"{where}: {entry['name']!r} is not a valid episode name")
+    return entry
+
+
+def _counts(values) -> bool:
+    return all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in values)
+
+
 class EpisodeStore:
     """A folder of episodes: ``episodes/<name>.h5``, ``index.jsonl``, ``store.json`` and, once
     computed, ``action_stats.json``."""
@@ -291,33 +350,46 @@ class EpisodeStore:
             if not create:
                 raise EpisodeError(f"{self.root}: not an episode store (no {STORE_FILE})")
             (self.root / "episodes").mkdir(parents=True, exist_ok=True)
-            _write_atomic(meta, json.dumps({"format": STORE_FORMAT}, indent=2))
-        elif json.loads(meta.read_text()).get("format") != STORE_FORMAT:
-            raise EpisodeError(f"{meta}: unknown store format")
+            write_atomic(meta, json.dumps({"format": STORE_FORMAT}, indent=2))
+        else:
+            try:
+                found = json.loads(meta.read_text()).get("format")
+            except (ValueError, AttributeError):
+                found = None
+            if found != STORE_FORMAT:
+                raise EpisodeError(f"{meta}: unknown store format")
         self.index = self._read_index()
 
     def path(self, name: str) -> Path:
+        """The file of episode ``name``, always inside ``episodes/`` (EpisodeError otherwise)."""
+        if not valid_name(name):
+            raise EpisodeError(f"name: {name!r} is not a valid episode name")
         return self.root / "episodes" / f"{name}.h5"
 
     def _read_index(self) -> dict[str, dict]:
+        """The index's entries whose files exist, then the episodes a crash left out of it, read
+        from their files. Reading never writes: the next ``write`` lists those (``_unlisted``)."""
         entries: dict[str, dict] = {}
         index = self.root / INDEX_FILE
-        if index.exists():
-            for line in index.read_text().splitlines():
-                try:
-                    entry = json.loads(line)
-                except json.JSONDecodeError:  # a line cut by a crash: the file check below decides
-                    continue
-                if self.path(entry["name"]).exists():
-                    entries[entry["name"]] = entry
+        lines = index.read_text().splitlines() if index.exists() else []
+        for number, line in enumerate(lines, start=1):
+            try:
+                entry = json.loads(line)
+            except json.JSONDecodeError:  # a line cut by a crash: the file check below decides
+                continue
+            entry = _index_entry(entry, f"{index}:{number}")
+            if self.path(entry["name"]).exists():
+                entries[entry["name"]] = entry
         # Episodes renamed into place whose index line a crash prevented: read them back.
+        self._unlisted: list[dict] = []
         for path in sorted((self.root / "episodes").glob("*.h5")):
-            if path.stem not in entries:
-                try:
-                    entries[path.stem] = self._entry(path.stem)
-                except EpisodeError:
-                    continue
-                self._append_index(entries[path.stem])
+            if path.stem in entries or not valid_name(path.stem):
+                continue
+            try:
+                entries[path.stem] = self._entry(path.stem)
+            except EpisodeError:
+                continue
+            self._unlisted.append(entries[path.stem])
         return entries
 
     def _entry(self, name: str) -> dict:
@@ -330,11 +402,15 @@ class EpisodeStore:
                 "bytes": self.path(name).stat().st_size,
             }
 
-    def _append_index(self, entry: dict) -> None:
-        with open(self.root / INDEX_FILE, "a") as f:
-            f.write(json.dumps(entry) + "\n")
+    def _append_index(self, *entries: dict) -> None:
+        path = self.root / INDEX_FILE
+        created = not path.exists()
+        with open(path, "a") as f:
+            f.write("".join(json.dumps(entry) + "\n" for entry in entries))
             f.flush()
             os.fsync(f.fileno())
+        if created:  # the new file's name is in the folder, which needs its own fsync
+            fsync_dir(self.root)
 
     def names(self) -> list[str]:
         return sorted(self.index)
@@ -346,12 +422,12 @@ class EpisodeStore:
         return name in self.index
 
     def write(self, name: str, episode: Episode) -> None:
-        """Add an episode (atomically); refuses names with path separators."""
-        if not name or "/" in name or name.startswith("."):
-            raise ValueError(f"name: {name!r} is not a valid episode name")
+        """Add an episode (atomically), and list the episodes a crash left out of the index;
+        refuses names that are not ``valid_name``."""
         write_episode(self.path(name), episode)
         entry = self._entry(name)
-        self._append_index(entry)
+        self._append_index(*self._unlisted, entry)
+        self._unlisted = []
         self.index[name] = entry
 
     def open(self, name: str) -> EpisodeReader:
@@ -393,7 +469,7 @@ class EpisodeStore:
             raise EpisodeError(f"{self.root}: no readable episode to compute statistics from")
         stats = ActionStatistics.from_actions(np.concatenate(actions))
         report = {"key": key, "episodes": len(names), "skipped": skipped, "stats": asdict(stats)}
-        _write_atomic(path, json.dumps(report, indent=2))  # several ranks may write it at once
+        write_atomic(path, json.dumps(report, indent=2))  # several ranks may write it at once
         return stats
 
     def info(self) -> dict:

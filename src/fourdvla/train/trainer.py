@@ -12,16 +12,19 @@ Output folder::
       model/                 the final model (from_pretrained folder)
       tensorboard/           TensorBoard logs (wandb instead or as well, when asked)
 
-Checkpoints are written to a temporary folder and renamed into place, and ``latest`` is replaced
-atomically after that, so a crash never leaves a corrupt latest checkpoint. ``resume=True``
+Checkpoints and the final ``model/`` are written to a temporary folder, synced and renamed into
+place (``fourdvla.durable``), and ``latest`` is replaced the same way after that, so neither a
+crash nor a power cut leaves a corrupt latest checkpoint or a part of a model. ``resume=True``
 restores the model, optimizer, scheduler, RNG states and the position in the data (epoch and
-batch), so a resumed run's losses match an uninterrupted one's.
+batch), so a resumed run's losses match an uninterrupted one's; a ``metrics.jsonl`` line the kill
+cut short is dropped, with a warning.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import logging
 import math
 import os
 import shutil
@@ -34,12 +37,15 @@ import torch
 from fourdvla.data.dataset import EpisodeDataset
 from fourdvla.data.shards import ShardStream, is_sharded
 from fourdvla.data.store import EpisodeStore
+from fourdvla.durable import fsync_dir, replace_dir, write_atomic
 from fourdvla.model import FourDVLA
 from fourdvla.train.recipes import Recipe
 
 CHECKPOINTS = "checkpoints"
 LATEST = "latest"
 STATE_FILE = "trainer_state.json"
+
+log = logging.getLogger(__name__)
 
 
 def build_model(recipe: Recipe) -> FourDVLA:
@@ -231,27 +237,33 @@ class _Run:
                 "recipe": self.recipe.name,
             }
             (tmp / STATE_FILE).write_text(json.dumps(state, indent=2))
-            shutil.rmtree(root / name, ignore_errors=True)
-            os.replace(tmp, root / name)
-            pointer = root / f".{LATEST}.tmp"
-            pointer.write_text(name)
-            os.replace(pointer, root / LATEST)
+            fsync_dir(self.out)  # holds checkpoints/, created with the first one
+            replace_dir(tmp, root / name)  # every file synced before the rename, the folder after
+            write_atomic(root / LATEST, name)
         accelerator.wait_for_everyone()
 
     def open_metrics(self):
         """metrics.jsonl for appending (main process only), less what a killed run logged after
-        its last checkpoint."""
+        its last checkpoint and a last line the kill cut short."""
         if not self.accelerator.is_main_process:
             return None
         path = self.out / "metrics.jsonl"
+        lines = path.read_text().splitlines() if path.exists() else []
         kept = []
-        if path.exists():
-            kept = [
-                line
-                for line in path.read_text().splitlines()
-                if line and json.loads(line)["step"] <= self.step
-            ]
-        path.write_text("".join(line + "\n" for line in kept))
+        for number, line in enumerate(lines, start=1):
+            if not line:
+                continue
+            try:
+                if json.loads(line)["step"] <= self.step:
+                    kept.append(line)
+            except (ValueError, TypeError, KeyError):
+                if number < len(lines):  # only the last line can be cut by a kill
+                    raise ValueError(
+                        f"{path}:{number}: not a metrics record: {line[:80]!r}"
+                    ) from None
+                log.warning("%s: skipped its torn last line (%d characters)", path, len(line))
+        # Atomic: a crash while rewriting keeps the whole old file, not a part of it.
+        write_atomic(path, "".join(line + "\n" for line in kept))
         return open(path, "a")
 
     def log(self, metrics, bar, sums: dict, rate: float) -> None:
@@ -421,9 +433,11 @@ def train(
         samples = run.epoch_steps(metrics, bar, tick, samples)
     bar.close()
     if accelerator.is_main_process:
-        final = out / "model"
-        shutil.rmtree(final, ignore_errors=True)
-        run.unwrapped.save_pretrained(final)
+        # Through a temporary folder: a crash while saving keeps the previous model/ whole.
+        tmp = out / ".tmp_model"
+        shutil.rmtree(tmp, ignore_errors=True)
+        run.unwrapped.save_pretrained(tmp)
+        replace_dir(tmp, out / "model")
         metrics.close()
     accelerator.wait_for_everyone()
     accelerator.end_training()  # also ends the process group

@@ -1,0 +1,114 @@
+"""Checks that make an HDF5 file from an untrusted source safe to read: everything it holds is
+in the file itself, every declared size is backed by bytes stored in the file, and shapes are
+checked from the declarations before anything is read.
+
+HDF5 lets a file point elsewhere: soft and external links, datasets with external raw storage
+(a byte range of any other file, ``/etc/passwd`` included) and virtual datasets (slices of other
+files). It also lets a small file declare a huge dataset whose chunks were never written: reading
+it returns fill values, so a 10 KB file can declare 40 M steps and make a reader allocate
+gigabytes. These checks refuse both before anything is read.
+"""
+
+from __future__ import annotations
+
+import math
+
+# Filters whose output is at most about 1000 times smaller than their input (deflate's bound is
+# 1032:1, LZF's far lower; shuffle and fletcher32 keep the size): with every chunk stored, what
+# a file declares is at most about 1000 times what it holds.
+BOUNDED_FILTERS = {1: "gzip", 2: "shuffle", 3: "fletcher32", 32000: "lzf"}
+
+
+class RefusedFile(ValueError):
+    """An HDF5 file refused before reading: it points outside itself, declares data it does not
+    store, or declares other shapes than the reader asks for."""
+
+
+def check_self_contained(file) -> None:
+    """Raise RefusedFile unless the open ``h5py.File`` ``file`` has hard links only and every
+    dataset's data in the file: no external or virtual storage, no filter outside
+    ``BOUNDED_FILTERS``, every chunk (or the contiguous block) stored, and no more stored bytes
+    than the file has."""
+    import h5py  # the sim, droid, rlds and train extras
+
+    def link_problem(name: str) -> str | None:
+        link = file.get(name, getlink=True)
+        if not isinstance(link, h5py.HardLink):
+            return f"{name}: a {type(link).__name__} (links are refused)"
+        return None
+
+    problem = file.visit_links(link_problem)
+    if problem:
+        raise RefusedFile(problem)
+    stored = 0
+
+    def dataset_problem(name: str, item) -> str | None:
+        nonlocal stored
+        if not isinstance(item, h5py.Dataset):
+            return None
+        problem = _storage_problem(item)
+        stored += item.id.get_storage_size()
+        return f"{name}: {problem}" if problem else None
+
+    problem = file.visititems(dataset_problem)
+    if problem:
+        raise RefusedFile(problem)
+    size = file.id.get_filesize()
+    if stored > size:
+        raise RefusedFile(f"its datasets claim {stored} stored bytes, the file has {size}")
+
+
+def _storage_problem(dataset) -> str | None:
+    import h5py  # the sim, droid, rlds and train extras
+
+    plist = dataset.id.get_create_plist()
+    if plist.get_layout() == h5py.h5d.VIRTUAL:
+        return "a virtual dataset (data in other files is refused)"
+    if plist.get_external_count():
+        return "external raw storage (data in other files is refused)"
+    filters = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
+    unbounded = [f for f in filters if f not in BOUNDED_FILTERS]
+    if unbounded:
+        return f"filters {unbounded} are not among {sorted(BOUNDED_FILTERS.values())}"
+    if dataset.chunks is None:  # contiguous or compact: one block of exactly the data's size
+        stored = dataset.id.get_storage_size()
+        if stored != dataset.nbytes:
+            return f"declares {dataset.shape} ({dataset.nbytes} bytes) but stores {stored} bytes"
+        return None
+    needed = math.prod(math.ceil(n / c) for n, c in zip(dataset.shape, dataset.chunks, strict=True))
+    chunks = dataset.id.get_num_chunks()
+    if chunks != needed:
+        return f"declares {dataset.shape} in {needed} chunks but stores {chunks}"
+    return None
+
+
+def text_attribute(obj, key: str) -> str | None:
+    """The scalar string attribute ``key`` of a file, group or dataset, or None when it is
+    missing or not a scalar string (an array attribute is never read)."""
+    if key not in obj.attrs:
+        return None
+    attribute = obj.attrs.get_id(key)
+    if attribute.shape != () or attribute.dtype.kind not in "OSU":
+        return None
+    value = obj.attrs[key]
+    return value.decode(errors="replace") if isinstance(value, bytes) else str(value)
+
+
+def declared_shape(file, key: str, row: tuple | None, rows: int | None = None) -> tuple:
+    """The declared shape of the dataset ``key``, without reading it; RefusedFile unless it is a
+    dataset of ``rows`` rows (when given) of shape ``row`` (None entries: any size; None: any
+    shape)."""
+    try:
+        shape = getattr(file.get(key), "shape", None)  # groups and named types have none
+    except (KeyError, TypeError, ValueError):  # a path through a dataset
+        shape = None
+    if not shape:
+        raise RefusedFile(f"{key}: missing or not an array with a row per step")
+    if row is not None and (
+        len(shape) != 1 + len(row)
+        or any(want not in (None, got) for want, got in zip(row, shape[1:], strict=True))
+    ):
+        raise RefusedFile(f"{key}: shape {shape}, not rows of {row}")
+    if rows is not None and shape[0] != rows:
+        raise RefusedFile(f"{key}: {shape[0]} rows, actions have {rows}")
+    return shape
