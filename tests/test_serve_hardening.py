@@ -388,13 +388,16 @@ def test_a_silent_websocket_is_closed(model):
 def test_a_full_queue_refuses_and_a_deadline_answers(model, stream, expected):
     gate = Gate()
     with Served(model, gate.executor, max_queue=2, max_batch=1, max_wait_ms=0) as served:
+        sessions = [served.session() for _ in range(6)]
         gate.close()
         with ThreadPoolExecutor(6) as pool:
-            replies = list(pool.map(lambda _: served.act(stream[0]), range(6)))
-            codes = sorted(r.status_code for r in replies if r.status_code != 200)
+            futures = [pool.submit(served.act, stream[0], session_id=s) for s in sessions]
+            time.sleep(1.0)
             gate.open()
-        assert codes.count(503) >= 3, codes
-        assert all("steps queued" in r.json()["error"] for r in replies if r.status_code == 503)
+            replies = [f.result() for f in futures]
+        refused = [r for r in replies if r.status_code != 200]
+        assert len(refused) >= 3 and {r.status_code for r in refused} == {503}
+        assert all("steps queued" in r.json()["error"] for r in refused)
     gate = Gate()
     with Served(model, gate.executor, request_timeout_s=0.5) as served:
         session = served.session()
@@ -408,6 +411,38 @@ def test_a_full_queue_refuses_and_a_deadline_answers(model, stream, expected):
         np.testing.assert_allclose(
             actions(served.act(stream[0], session_id=session)), expected[0], atol=1e-5
         )
+
+
+def test_a_flood_without_sessions_neither_refuses_nor_delays_a_robot(model, stream, expected):
+    gate = Gate()
+    with Served(model, gate.executor, max_queue=4, max_batch=1, max_wait_ms=0) as served:
+        robot = served.session()
+        gate.close()
+        done = []
+
+        def anonymous(_):
+            reply = served.act(stream[0])
+            if reply.status_code == 200:
+                done.append((time.perf_counter(), "anonymous"))
+            return reply.status_code
+
+        def mine():
+            reply = served.act(stream[0], session_id=robot)
+            done.append((time.perf_counter(), "robot"))
+            return reply
+
+        with ThreadPoolExecutor(8) as pool:
+            flood = [pool.submit(anonymous, i) for i in range(8)]
+            time.sleep(1.0)  # one step holds the model, two wait: the other five are refused
+            robot_reply = pool.submit(mine)
+            time.sleep(0.5)
+            gate.open()
+            reply = robot_reply.result()
+            codes = sorted(f.result() for f in flood)
+        assert codes.count(503) == 5 and codes.count(200) == 3
+        np.testing.assert_allclose(actions(reply), expected[0], atol=1e-5)
+        # Served right after the step that held the model, before the two that waited longer.
+        assert [name for _, name in sorted(done)].index("robot") == 1, done
 
 
 # 8. A hung-up client.

@@ -3,12 +3,15 @@
 One guilty request fails alone: a batch whose forward raises is retried sample by sample, and a
 step that fails, times out or whose client has gone is undone in its session
 (``FourDVLAPolicy.discard``), so it leaves no frame in the history. The queue is bounded
-(``Unavailable`` past it) and every step has a deadline.
+(``Unavailable`` past it) and every step has a deadline. Anonymous steps (HTTP requests without
+a session, which anyone can send in any number) may fill only half the queue and are served
+after the steps of sessions, so a flood of them neither refuses nor delays a robot much.
 """
 
 from __future__ import annotations
 
 import asyncio
+import itertools
 import logging
 import queue
 import time
@@ -34,6 +37,7 @@ class _Step:
     observation: dict
     future: asyncio.Future
     queued: float  # time.perf_counter() when it arrived
+    anonymous: bool = False
 
 
 class Batcher:
@@ -57,7 +61,9 @@ class Batcher:
         self.model = model
         self.max_batch, self.max_wait = max_batch, max_wait_ms / 1e3
         self.max_queue, self.timeout_s = max_queue, timeout_s
-        self.queue: asyncio.Queue | None = None
+        self.queue: asyncio.PriorityQueue | None = None  # (anonymous, arrival, _Step)
+        self._arrivals = itertools.count()
+        self.anonymous_queued = 0
         self.task: asyncio.Task | None = None  # held here: the loop keeps only a weak reference
         self.executor = executor or model_thread()
         # The sizes of the last ``keep_sizes`` batches (for tests and benchmarks), bounded as
@@ -71,25 +77,33 @@ class Batcher:
         """False once the batching task has ended (it only ends when the server stops)."""
         return self.task is None or not self.task.done()
 
-    def _admit(self) -> None:
+    def _admit(self, anonymous: bool = False) -> None:
         if self.closing:
             raise Unavailable("the policy server is shutting down")
         if self.task is not None and self.task.done():
             raise Unavailable("the policy server's batcher has stopped; see the server's log")
         if self.queue is not None and self.queue.qsize() >= self.max_queue:
             raise Unavailable(f"the server has {self.max_queue} steps queued; retry later")
+        if anonymous and self.anonymous_queued >= self.max_queue // 2:
+            raise Unavailable(
+                f"the server has {self.anonymous_queued} steps without a session queued; retry "
+                "later, or open a session"
+            )
 
-    async def step(self, policy, observation) -> tuple[np.ndarray, dict]:
-        """One step of ``policy``'s episode. Cancelling the awaiting task (its client left)
-        drops the step, or undoes it if the model had already run it."""
+    async def step(self, policy, observation, anonymous: bool = False) -> tuple[np.ndarray, dict]:
+        """One step of ``policy``'s episode (``anonymous``: a one-off, served after the
+        sessions' steps). Cancelling the awaiting task (its client left) drops the step, or
+        undoes it if the model had already run it."""
         if self.task is None:
-            self.queue = asyncio.Queue()
+            self.queue = asyncio.PriorityQueue()
             self.task = asyncio.get_running_loop().create_task(self._run())
-        self._admit()
+        self._admit(anonymous)
         future = asyncio.get_running_loop().create_future()
         self.in_flight += 1
         try:
-            self.queue.put_nowait(_Step(policy, observation, future, time.perf_counter()))
+            step = _Step(policy, observation, future, time.perf_counter(), anonymous)
+            self.queue.put_nowait((anonymous, next(self._arrivals), step))
+            self.anonymous_queued += anonymous
             async with asyncio.timeout(self.timeout_s):
                 return await future  # a timeout or a cancellation cancels the future too
         except TimeoutError:
@@ -129,23 +143,29 @@ class Batcher:
         finally:
             # Cancelled (the server stops) or a BaseException: nobody may wait forever.
             while not self.queue.empty():
-                batch.append(self.queue.get_nowait())
+                batch.append(self._taken(self.queue.get_nowait()))
             _fail(batch, Unavailable("the policy server's batcher stopped"))
 
     async def _gather(self, batch: list) -> None:
         """Fill ``batch`` (the caller's, so that a cancelled gather loses no step)."""
         loop = asyncio.get_running_loop()
-        batch.append(await self.queue.get())
+        batch.append(self._taken(await self.queue.get()))
         # Everything already waiting (it queued while the model was busy) joins at once;
         # then up to max_wait for more.
         while len(batch) < self.max_batch and not self.queue.empty():
-            batch.append(self.queue.get_nowait())
+            batch.append(self._taken(self.queue.get_nowait()))
         deadline = loop.time() + self.max_wait
         while len(batch) < self.max_batch and deadline > loop.time():
             try:
-                batch.append(await asyncio.wait_for(self.queue.get(), deadline - loop.time()))
+                item = await asyncio.wait_for(self.queue.get(), deadline - loop.time())
             except TimeoutError:
                 break
+            batch.append(self._taken(item))
+
+    def _taken(self, item: tuple) -> _Step:
+        step = item[-1]
+        self.anonymous_queued -= step.anonymous
+        return step
 
     async def _serve(self, batch: list[_Step]) -> None:
         if not batch:

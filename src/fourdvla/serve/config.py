@@ -25,7 +25,9 @@ class ServeConfig:
         max_instruction_tokens: longer instructions are refused (the forward's cost grows with
             the square of the prompt, and one long prompt delays every robot batched after it).
         max_queue: steps waiting for the model; past it a request is refused (HTTP 503,
-            websocket close 1013) instead of waiting behind a queue that only grows.
+            websocket close 1013) instead of waiting behind a queue that only grows. Steps
+            without a session (anyone's, in any number) may fill only half of it, and wait
+            behind the sessions' steps.
         max_connections: open TCP connections (HTTP and websocket); past it a connection is
             answered 503 and closed.
         max_http_sessions: HTTP sessions kept; a new one evicts the least recently used only if

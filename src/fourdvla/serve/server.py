@@ -310,7 +310,7 @@ async def _act(payload: dict, observation: dict | None, session, batcher: Batche
             return {"reset": True}  # a reset on its own, as on websockets
         if payload.get("observe"):
             return {"observed": True, "server_timing": await batcher.observe(policy, observation)}
-        actions, timing = await batcher.step(policy, observation)
+        actions, timing = await batcher.step(policy, observation, anonymous=session is None)
         return {"actions": actions, "server_timing": timing}
 
 
