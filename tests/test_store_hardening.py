@@ -67,6 +67,26 @@ def test_a_file_declaring_steps_it_does_not_store_is_refused_unread(tmp_path, la
     assert out[0] == "['good']" and int(out[1]) < 200, out  # MiB
 
 
+def _with_honest_extras(store, name) -> dict:
+    """Write episode ``name`` with extras of every layout that holds its own data:
+    variable-length strings (stored as heap references), compressed chunks, empty and scalar
+    datasets. Returns the extras."""
+    episode = make_episode()
+    episode.extras = {
+        "text": "a scene description " * 50,
+        "names": np.array(["ab", "cde"], dtype=h5py.string_dtype()),
+        "states": np.arange(600.0).reshape(10, 60),
+        "empty": np.zeros((0, 3)),
+        "scalar": np.float64(2.5),
+    }
+    store.write(name, episode)
+    with h5py.File(store.path(name), "a") as f:
+        f.create_dataset(
+            "extras/packed", data=np.ones((40, 50)), chunks=(7, 50), compression="gzip"
+        )
+    return episode.extras | {"packed": np.ones((40, 50))}
+
+
 def test_an_attribute_that_is_an_array_is_never_read(tmp_path):
     store = EpisodeStore(tmp_path, create=True)
     store.write("good", make_episode())
@@ -107,15 +127,21 @@ def test_a_file_pointing_outside_itself_is_refused(tmp_path, kind):
     secret = tmp_path / "secret.txt"
     secret.write_bytes(b"hunter")  # stands for /etc/shadow or a key file
     store = EpisodeStore(tmp_path / "store", create=True)
-    store.write("good", make_episode())
+    extras = _with_honest_extras(store, "good")
     store.write("bad", make_episode(seed=1))
     with h5py.File(store.path("bad"), "r") as f:  # the file itself is an episode like any other
         assert f.attrs["format"] == "fourdvla.episode/1"
     _point_outside(store.path("bad"), kind, secret)
     refused = {"external storage": "external raw storage", "virtual": "a virtual dataset"}
-    match = rf"bad\.h5: refused: extras/secret: .*{refused.get(kind, 'Link')}"
+    match = rf"bad\.h5: refused: extras/secret: .*{refused.get(kind, kind)}"
     with pytest.raises(EpisodeError, match=match):
         EpisodeStore(tmp_path / "store").open("bad")  # listed, but never read
+    with EpisodeStore(tmp_path / "store").open("good") as reader:  # no honest file refused
+        assert reader.extra("text").decode() == extras["text"]
+        assert [n.decode() for n in reader.extra("names")] == ["ab", "cde"]
+        assert reader.extra("empty").shape == (0, 3) and reader.extra("scalar") == 2.5
+        for key in ("states", "packed"):
+            np.testing.assert_array_equal(reader.extra(key), extras[key])
 
 
 @pytest.mark.parametrize(

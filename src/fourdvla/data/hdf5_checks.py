@@ -28,41 +28,38 @@ def check_self_contained(file) -> None:
     """Raise RefusedFile unless the open ``h5py.File`` ``file`` has hard links only and every
     dataset's data in the file: no external or virtual storage, no filter outside
     ``BOUNDED_FILTERS``, every chunk (or the contiguous block) stored, and no more stored bytes
-    than the file has."""
+    than the file has. Through h5py's low-level API: the high-level one costs milliseconds."""
     import h5py  # the sim, droid, rlds and train extras
 
-    def link_problem(name: str) -> str | None:
-        link = file.get(name, getlink=True)
-        if not isinstance(link, h5py.HardLink):
-            return f"{name}: a {type(link).__name__} (links are refused)"
-        return None
-
-    problem = file.visit_links(link_problem)
-    if problem:
-        raise RefusedFile(problem)
+    links, objects = [], []
+    file.id.links.visit(lambda name, info: links.append((name, info.type)), info=True)
+    for name, kind in links:
+        if kind != h5py.h5l.TYPE_HARD:
+            what = {h5py.h5l.TYPE_SOFT: "a soft", h5py.h5l.TYPE_EXTERNAL: "an external"}
+            link = f"{what.get(kind, 'a user-defined')} link"
+            raise RefusedFile(f"{name.decode()}: {link} (links are refused)")
+    h5py.h5o.visit(file.id, lambda name, info: objects.append((name, info.type)), info=True)
     stored = 0
-
-    def dataset_problem(name: str, item) -> str | None:
-        nonlocal stored
-        if not isinstance(item, h5py.Dataset):
-            return None
-        problem = _storage_problem(item)
-        stored += item.id.get_storage_size()
-        return f"{name}: {problem}" if problem else None
-
-    problem = file.visititems(dataset_problem)
-    if problem:
-        raise RefusedFile(problem)
+    for name, kind in objects:
+        if kind != h5py.h5o.TYPE_DATASET:
+            continue
+        dataset = h5py.h5d.open(file.id, name)
+        problem = _storage_problem(dataset)
+        if problem:
+            raise RefusedFile(f"{name.decode()}: {problem}")
+        stored += dataset.get_storage_size()
     size = file.id.get_filesize()
     if stored > size:
         raise RefusedFile(f"its datasets claim {stored} stored bytes, the file has {size}")
 
 
 def _storage_problem(dataset) -> str | None:
+    """What is wrong with where the dataset (an ``h5py.h5d.DatasetID``) keeps its data."""
     import h5py  # the sim, droid, rlds and train extras
 
-    plist = dataset.id.get_create_plist()
-    if plist.get_layout() == h5py.h5d.VIRTUAL:
+    plist = dataset.get_create_plist()
+    layout = plist.get_layout()
+    if layout == h5py.h5d.VIRTUAL:
         return "a virtual dataset (data in other files is refused)"
     if plist.get_external_count():
         return "external raw storage (data in other files is refused)"
@@ -70,15 +67,22 @@ def _storage_problem(dataset) -> str | None:
     unbounded = [f for f in filters if f not in BOUNDED_FILTERS]
     if unbounded:
         return f"filters {unbounded} are not among {sorted(BOUNDED_FILTERS.values())}"
-    if dataset.chunks is None:  # contiguous or compact: one block of exactly the data's size
-        stored = dataset.id.get_storage_size()
-        if stored != dataset.nbytes:
-            return f"declares {dataset.shape} ({dataset.nbytes} bytes) but stores {stored} bytes"
+    shape, kind = dataset.shape, dataset.get_type()
+    if layout != h5py.h5d.CHUNKED:  # contiguous or compact: one block of all the data
+        # A variable-length element is stored as a reference into the file's heap.
+        variable = kind.get_class() == h5py.h5t.VLEN or (
+            kind.get_class() == h5py.h5t.STRING and kind.is_variable_str()
+        )
+        declared = math.prod(shape) * (1 if variable else kind.get_size())
+        stored = dataset.get_storage_size()
+        if stored < declared:
+            return f"declares {shape} ({declared} bytes) but stores {stored} bytes"
         return None
-    needed = math.prod(math.ceil(n / c) for n, c in zip(dataset.shape, dataset.chunks, strict=True))
-    chunks = dataset.id.get_num_chunks()
+    chunk = plist.get_chunk()
+    needed = math.prod(math.ceil(n / c) for n, c in zip(shape, chunk, strict=True))
+    chunks = dataset.get_num_chunks()
     if chunks != needed:
-        return f"declares {dataset.shape} in {needed} chunks but stores {chunks}"
+        return f"declares {shape} in {needed} chunks but stores {chunks}"
     return None
 
 
