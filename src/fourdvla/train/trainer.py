@@ -227,6 +227,7 @@ class _Run:
             tmp.mkdir(parents=True)
         accelerator.wait_for_everyone()
         accelerator.save_state(str(tmp))
+        accelerator.wait_for_everyone()  # every process's RNG file written before the sync
         if accelerator.is_main_process:
             self.unwrapped.save_pretrained(tmp / "model")
             state = {
