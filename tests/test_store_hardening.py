@@ -154,13 +154,14 @@ def test_a_file_pointing_outside_itself_is_refused(tmp_path, kind):
         {"name": "good", "steps": "10", "instruction": "x", "cameras": {}, "bytes": 1},
         {"name": "good", "steps": 10, "instruction": "x", "cameras": {"a": [48]}, "bytes": 1},
         {"name": "good", "steps": -1, "instruction": "x", "cameras": {}, "bytes": 1},
+        "nested",
     ],
 )
 def test_a_malformed_index_line_raises_episode_error(tmp_path, line):
     store = EpisodeStore(tmp_path, create=True)
     store.write("good", make_episode())
     with open(tmp_path / "index.jsonl", "a") as f:
-        f.write(json.dumps(line) + "\n")
+        f.write(("[" * 100_000 + "]" * 100_000 if line == "nested" else json.dumps(line)) + "\n")
     with pytest.raises(EpisodeError, match=r"index\.jsonl:2: "):
         EpisodeStore(tmp_path)
 

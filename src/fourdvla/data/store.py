@@ -185,7 +185,7 @@ class EpisodeReader:
         self.instruction = text_attribute(f, "instruction")
         try:
             self.metadata = json.loads(text_attribute(f, "metadata") or "")
-        except ValueError:
+        except (ValueError, RecursionError):  # not JSON, or nested past the parser's depth
             self.metadata = None
         if self.instruction is None or not isinstance(self.metadata, dict):
             raise EpisodeError(f"{self.path}: attribute instruction or metadata missing or bad")
@@ -377,6 +377,8 @@ class EpisodeStore:
                 entry = json.loads(line)
             except json.JSONDecodeError:  # a line cut by a crash: the file check below decides
                 continue
+            except RecursionError:  # nested past the parser's depth: no crash writes that
+                raise EpisodeError(f"{index}:{number}: not an index entry (nested)") from None
             entry = _index_entry(entry, f"{index}:{number}")
             if self.path(entry["name"]).exists():
                 entries[entry["name"]] = entry
