@@ -78,6 +78,7 @@ def _with_honest_extras(store, name) -> dict:
         "states": np.arange(600.0).reshape(10, 60),
         "empty": np.zeros((0, 3)),
         "scalar": np.float64(2.5),
+        "none": h5py.Empty("f4"),
     }
     store.write(name, episode)
     with h5py.File(store.path(name), "a") as f:
@@ -140,6 +141,7 @@ def test_a_file_pointing_outside_itself_is_refused(tmp_path, kind):
         assert reader.extra("text").decode() == extras["text"]
         assert [n.decode() for n in reader.extra("names")] == ["ab", "cde"]
         assert reader.extra("empty").shape == (0, 3) and reader.extra("scalar") == 2.5
+        assert reader.extra("none") == h5py.Empty("f4")
         for key in ("states", "packed"):
             np.testing.assert_array_equal(reader.extra(key), extras[key])
 

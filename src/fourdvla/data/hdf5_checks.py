@@ -68,6 +68,8 @@ def _storage_problem(dataset) -> str | None:
     if unbounded:
         return f"filters {unbounded} are not among {sorted(BOUNDED_FILTERS.values())}"
     shape, kind = dataset.shape, dataset.get_type()
+    if shape is None:  # a null dataspace (h5py.Empty): no data to store
+        return None
     if layout != h5py.h5d.CHUNKED:  # contiguous or compact: one block of all the data
         # A variable-length element is stored as a reference into the file's heap.
         variable = kind.get_class() == h5py.h5t.VLEN or (
