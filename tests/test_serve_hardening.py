@@ -445,6 +445,21 @@ def test_a_flood_without_sessions_neither_refuses_nor_delays_a_robot(model, stre
         assert [name for _, name in sorted(done)].index("robot") == 1, done
 
 
+def test_junk_is_answered_without_the_model_thread(model, stream):
+    """The contract is checked before a step is queued: a stuck model thread (or a busy one)
+    does not delay the answer to a malformed observation, nor does the junk take a batch's
+    place."""
+    gate = Gate()
+    with Served(model, gate.executor) as served:
+        gate.close()
+        camera = {k: v for k, v in stream[0]["cameras"]["agentview"].items() if k != "K"}
+        tick = time.perf_counter()
+        reply = served.act({"instruction": "pick", "cameras": {"agentview": camera}}, timeout=5)
+        assert reply.status_code == 400 and "'K']: missing" in reply.json()["error"]
+        assert time.perf_counter() - tick < 2
+        gate.open()
+
+
 # 8. A hung-up client.
 
 

@@ -11,6 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from fourdvla.observation import validate_observation
 from fourdvla.serve.config import ServeConfig
 
 # A token is rarely over 16 characters, so an instruction this many times longer than the token
@@ -71,19 +72,30 @@ def check_instruction(observation, processor, max_tokens: int) -> None:
         raise ValueError(f"instruction: {tokens} tokens is over the server's limit of {max_tokens}")
 
 
-class Admission:
-    """Decodes a message and checks its costs on a small thread pool, off the event loop."""
+def _is_reset_only(observation) -> bool:
+    return (
+        isinstance(observation, dict)
+        and bool(observation.get("reset"))
+        and ("cameras" not in observation)
+    )
 
-    def __init__(self, processor, config: ServeConfig, workers: int = 2):
-        self.processor, self.config = processor, config
+
+class Admission:
+    """Decodes a message and checks its costs and the contract on a small thread pool, off the
+    event loop, so that junk never takes a batch's place or the model thread's time."""
+
+    def __init__(self, processor, config: ServeConfig, views, workers: int = 2):
+        self.processor, self.config, self.views = processor, config, tuple(views)
         self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="fourdvla-decode")
 
     def _check(self, decode, data, convert):
         message = decode(data)
         observation = convert(message) if convert is not None else message
-        if isinstance(observation, dict):
-            check_sizes(observation, self.config.max_image_side)
-            check_instruction(observation, self.processor, self.config.max_instruction_tokens)
+        if observation is None or _is_reset_only(observation):
+            return message, observation
+        check_sizes(observation, self.config.max_image_side)
+        check_instruction(observation, self.processor, self.config.max_instruction_tokens)
+        validate_observation(observation, self.views)  # again in prepare: this copy is dropped
         return message, observation
 
     async def __call__(self, decode, data, convert=None):

@@ -116,7 +116,7 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
         max_queue=config.max_queue,
         timeout_s=config.request_timeout_s,
     )
-    admission = Admission(model.processor, config)
+    admission = Admission(model.processor, config, model.config.views)
     sessions = HttpSessions(model, config.max_http_sessions, config.session_idle_s)
     info = metadata(model)
     app.state.batcher, app.state.sessions = batcher, sessions
