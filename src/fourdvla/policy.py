@@ -129,6 +129,7 @@ class FourDVLAPolicy:
         cfg = self.config
         obs = validate_observation(observation, cfg.views)
         current = [self.processor.view(obs["cameras"][v], cfg.current_size) for v in cfg.views]
+        state = proprio_state(obs, cfg)
         before = (self._frames.copy(), self._timestep, self.last_offsets)
         self._push(obs)
         self._before_step = before
@@ -144,6 +145,7 @@ class FourDVLAPolicy:
                 history=history,
                 history_offsets=offsets[1:],
                 timestep=self._timestep,
+                state=state,
             )
         except Exception:
             self.discard()
@@ -176,6 +178,21 @@ class FourDVLAPolicy:
         if self.processor.normalizer is not None:
             actions = self.processor.normalizer.unnormalize(actions)
         return actions[0] if self.config.chunk == 1 else actions
+
+
+def proprio_state(obs: dict, config) -> torch.Tensor | None:
+    """The validated observation's state (D,) for a model that reads it (``config.proprio``, a
+    FourDVLAConfig), None for one that does not; ValueError if it is missing or not D long."""
+    if not config.proprio:
+        return None
+    if "state" not in obs:
+        raise ValueError("state: the model reads the proprioceptive state (proprio); send it")
+    if obs["state"].shape != (config.proprio_dim,):
+        raise ValueError(
+            f"state: the model reads {config.proprio_dim} values (proprio_dim), got "
+            f"{obs['state'].shape[0]}"
+        )
+    return torch.from_numpy(obs["state"])
 
 
 def check_execute(execute: int, chunk: int) -> int:

@@ -83,6 +83,10 @@ class EpisodeDataset(torch.utils.data.Dataset):
         self.view_pool = tuple(view_pool) if view_pool else self.needs.views[:1]
         if set(self.view_pool) & set(self.needs.views[1:]):
             raise ValueError(f"view_pool: {self.view_pool} overlaps the other views")
+        if chaos is not None and self.needs.proprio:
+            # Chaos moves the robot frame, and the state (poses in that frame) would have to move
+            # with it: not done, so refused.
+            raise ValueError("chaos: not supported for a model that reads the state (proprio)")
         self.chaos = chaos
         self._readers: OrderedDict[str, EpisodeReader] = OrderedDict()
         self.skipped: list[tuple[str, str]] = []
@@ -138,8 +142,13 @@ class EpisodeDataset(torch.utils.data.Dataset):
         try:
             with EpisodeReader(self.store.path(name)) as reader:  # validates lengths and fields
                 rotation = reader.metadata.get("action_rotation")
+                state = reader.proprio() if self.needs.proprio else None
         except EpisodeError as exc:
             return str(exc)
+        dim = self.processor.config.proprio_dim
+        if self.needs.proprio and (state is None or state.shape[1] != dim):
+            found = "none" if state is None else f"{state.shape[1]} values"
+            return f"the model reads a state of {dim} values (proprio_dim), the episode has {found}"
         if self.chaos is not None and rotation is None:
             return "chaos needs the episode's action_rotation (metadata), which it lacks"
         return None
@@ -236,6 +245,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
             history_offsets=offsets[1:],
             timestep=t,
             actions=torch.from_numpy(actions),
+            state=torch.from_numpy(reader.proprio()[t]) if needs.proprio else None,
         )
 
     def collate(self, samples: list[Sample]):

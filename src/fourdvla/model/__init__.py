@@ -1,7 +1,8 @@
 """The 4D-VLA model: configuration, processor and network."""
 
 from fourdvla.model.configuration import BACKBONES, DataNeeds, FourDVLAConfig
-from fourdvla.model.modeling import FourDVLA, FourDVLAOutput, action_loss
+from fourdvla.model.heads import action_loss
+from fourdvla.model.modeling import FourDVLA, FourDVLAOutput
 from fourdvla.model.processor import FourDVLAInputs, FourDVLAProcessor, Sample, ViewInputs, collate
 
 __all__ = [

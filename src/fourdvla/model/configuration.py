@@ -14,6 +14,8 @@ from pathlib import Path
 # compressors of the appendix's frame sampling ablations (docs/ablations.md).
 SAMPLERS = ("mbs", "uniform", "single", "grid", "qformer", "adaptive")
 TEMPORAL_ENCODINGS = ("concat", "additive", "sinusoidal", "absolute", "none")
+# The action heads of the appendix's ablation (docs/ablations.md; fourdvla.model.heads).
+HEADS = ("mlp", "autoregressive", "diffusion")
 
 # InternViT-300M-448px-V2_5, the vision tower of InternVL2.5 (1B/2B/4B) and InternVL3 (1B/2B).
 _INTERNVIT_300M = {
@@ -116,6 +118,7 @@ class DataNeeds:
         chunk: action targets a_t .. a_{t+chunk-1}.
         crop_area: fraction of the image's area each view is cropped to (random box in
             training, centre box at inference).
+        proprio: the sample carries the step's proprioceptive state (the model reads it).
     """
 
     views: tuple[str, ...]
@@ -126,6 +129,7 @@ class DataNeeds:
     sampler: str
     chunk: int
     crop_area: float
+    proprio: bool = False
 
 
 @dataclass(frozen=True)
@@ -166,8 +170,15 @@ class FourDVLAConfig:
         max_timestep: size of the absolute-step table (steps beyond it share the last entry).
         chunk: number of future actions the head predicts; head_hidden: its hidden width.
         lambda_d: weight of the directional loss; direction_eps: the epsilon of d(x) in the
-            units of the normalised actions.
+            units of the normalised actions (both for the MLP head's loss only).
         freeze_vision: keep the vision tower frozen (the paper does, in both stages).
+        head: "mlp" (regression on the action query's hidden state, the paper's), "autoregressive"
+            (OpenVLA's 256 bins per dimension as tokens, greedy decoding) or "diffusion" (a
+            conditional denoiser, DDIM sampling); docs/ablations.md.
+        diffusion_steps / diffusion_inference_steps: the diffusion head's training timesteps T
+            and its DDIM sampling steps (1..T).
+        proprio: feed the observation's ``state`` as one token before the action query (the
+            paper finds it hurts); proprio_dim: the state's length D (8 for LIBERO, 7 for DROID).
     """
 
     internvl: dict
@@ -196,6 +207,11 @@ class FourDVLAConfig:
     lambda_d: float = 1.0
     direction_eps: float = 1e-2
     freeze_vision: bool = True
+    head: str = "mlp"
+    diffusion_steps: int = 100
+    diffusion_inference_steps: int = 10
+    proprio: bool = False
+    proprio_dim: int = 8
 
     def __post_init__(self):
         if isinstance(self.views, str):  # tuple("front") would be five one-letter cameras
@@ -236,6 +252,20 @@ class FourDVLAConfig:
             raise ValueError(
                 f"min_valid_fraction: must be in [0, 1], got {self.min_valid_fraction}"
             )
+        self._check_head_and_proprio()
+
+    def _check_head_and_proprio(self) -> None:
+        if self.head not in HEADS:
+            raise ValueError(f"head: {self.head!r} is not one of {HEADS}")
+        if self.diffusion_steps < 1:
+            raise ValueError(f"diffusion_steps: must be >= 1, got {self.diffusion_steps}")
+        if not 1 <= self.diffusion_inference_steps <= self.diffusion_steps:
+            raise ValueError(
+                f"diffusion_inference_steps: must be in 1..{self.diffusion_steps} (the training "
+                f"timesteps), got {self.diffusion_inference_steps}"
+            )
+        if self.proprio_dim < 1:
+            raise ValueError(f"proprio_dim: must be >= 1, got {self.proprio_dim}")
 
     def _check_history_compression(self) -> None:
         for name in ("grid_size", "qformer_queries", "qformer_layers"):

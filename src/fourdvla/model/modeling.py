@@ -35,6 +35,7 @@ from safetensors.torch import load_file, save_file
 from transformers import AutoModel, InternVLConfig
 
 from fourdvla.model.configuration import FourDVLAConfig
+from fourdvla.model.heads import ActionPrefix, build_action_head
 from fourdvla.model.history import (
     adaptive_keep,
     compact,
@@ -43,9 +44,9 @@ from fourdvla.model.history import (
     prune_blocks,
 )
 from fourdvla.model.processor import FourDVLAInputs, FourDVLAProcessor
+from fourdvla.model.proprio import ProprioEmbedding
 from fourdvla.model.tokenizer import build_offline_tokenizer
 from fourdvla.normalize import ActionNormalizer
-from fourdvla.observation import ACTION_DIM
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -109,40 +110,14 @@ class TemporalEncoding(nn.Module):
         return self.embedding(index.clamp(0, self.embedding.num_embeddings - 1))
 
 
-def action_loss(
-    prediction: torch.Tensor, target: torch.Tensor, lambda_d: float, eps: float
-) -> dict[str, torch.Tensor]:
-    """The paper's loss (section 3.4) on (..., 7) normalised actions, averaged over the batch.
-
-    L = ||dx^ - dx||_2 + ||dtheta^ - dtheta||_2 + BCE(g^, g) + lambda_d ||d(dx^) - d(dx)||_2 with
-    d(x) = x / (||x||_2 + eps). The norms are Euclidean norms (not squared), as printed.
-    ``prediction[..., 6]`` is the gripper logit; ``target[..., 6]`` is 0 (open) or 1 (closed).
-    """
-    prediction, target = prediction.float(), target.float()
-
-    def direction(x):
-        return x / (x.norm(dim=-1, keepdim=True) + eps)
-
-    terms = {
-        "translation": (prediction[..., :3] - target[..., :3]).norm(dim=-1).mean(),
-        "rotation": (prediction[..., 3:6] - target[..., 3:6]).norm(dim=-1).mean(),
-        "gripper": F.binary_cross_entropy_with_logits(prediction[..., 6], target[..., 6]),
-        "direction": (direction(prediction[..., :3]) - direction(target[..., :3]))
-        .norm(dim=-1)
-        .mean(),
-    }
-    terms["loss"] = (
-        terms["translation"] + terms["rotation"] + terms["gripper"] + lambda_d * terms["direction"]
-    )
-    return terms
-
-
 @dataclass
 class FourDVLAOutput:
-    """prediction: (B, chunk, 7) normalised [translation, rotation, gripper logit].
-    loss / losses: the total and each term, when targets were given."""
+    """prediction: (B, chunk, 7) normalised [translation, rotation, gripper score], the score's
+    sign the gripper decision (> 0 closed; the MLP head's logit, the other heads' 2 g - 1); with
+    targets given, None for the heads whose loss pass predicts nothing (autoregressive and
+    diffusion). loss / losses: the total and each term, when targets were given."""
 
-    prediction: torch.Tensor
+    prediction: torch.Tensor | None
     loss: torch.Tensor | None = None
     losses: dict[str, torch.Tensor] | None = None
 
@@ -171,10 +146,9 @@ class FourDVLA(nn.Module):
         heads = vlm.config.text_config.num_attention_heads
         self.history_compressor = history_compressor(config, text_dim, heads)
         self.action_query = nn.Parameter(torch.randn(text_dim) * 0.02)
-        self.action_head = nn.Sequential(
-            nn.Linear(text_dim, config.head_hidden),
-            nn.GELU(),
-            nn.Linear(config.head_hidden, config.chunk * ACTION_DIM),
+        self.action_head = build_action_head(config, text_dim, processor.tokenizer.vocab_size)
+        self.proprio_embedding = (
+            ProprioEmbedding(config.proprio_dim, text_dim) if config.proprio else None
         )
         dtype = next(vlm.parameters()).dtype
         for module in (
@@ -182,6 +156,7 @@ class FourDVLA(nn.Module):
             self.temporal_encoding,
             self.history_compressor,
             self.action_head,
+            self.proprio_embedding,
         ):
             if module is not None:
                 module.to(dtype)
@@ -447,23 +422,26 @@ class FourDVLA(nn.Module):
         if cfg.sampler == "adaptive":
             embeds, attention_mask = compact(embeds, attention_mask, keep)
 
-        query = self.action_query.to(embeds.dtype).expand(batch, 1, -1)
-        embeds = torch.cat([embeds, query], dim=1)
-        attention = torch.cat(
-            [
-                attention_mask,
-                torch.ones(batch, 1, dtype=torch.long, device=device),
-            ],
-            dim=1,
-        )
-        # Left padding: count positions from each sample's first real token.
-        positions = (attention.cumsum(dim=1) - 1).clamp(min=0)
-        hidden = self.vlm.language_model(
-            inputs_embeds=embeds, attention_mask=attention, position_ids=positions
-        ).last_hidden_state[:, -1]
-        prediction = self.action_head(hidden).view(batch, cfg.chunk, ACTION_DIM)
+        return self.act_on_prompt(embeds, attention_mask, inputs)
 
+    def act_on_prompt(
+        self, embeds: torch.Tensor, attention_mask: torch.Tensor, inputs: FourDVLAInputs
+    ) -> FourDVLAOutput:
+        """The prompt's embeddings (B, L, D) with their attention mask -> the head's output:
+        the proprioceptive token (with ``proprio``) and the action query are appended, and the
+        head (``fourdvla.model.heads``) reads from the query on."""
+        appended = [self.action_query.to(embeds.dtype).expand(len(embeds), 1, -1)]
+        if self.proprio_embedding is not None:
+            if inputs.state is None:
+                raise ValueError("inputs: the model reads the state (proprio=True); none given")
+            token = self.proprio_embedding(inputs.state.to(self.device))
+            appended.insert(0, token[:, None].to(embeds.dtype))
+        prefix = ActionPrefix(
+            embeds=torch.cat([embeds, *appended], dim=1),
+            attention=F.pad(attention_mask, (0, len(appended)), value=1),
+            language_model=self.vlm.language_model,
+        )
         if inputs.actions is None:
-            return FourDVLAOutput(prediction=prediction)
-        losses = action_loss(prediction, inputs.actions.to(device), cfg.lambda_d, cfg.direction_eps)
+            return FourDVLAOutput(prediction=self.action_head.predict(prefix))
+        prediction, losses = self.action_head.loss(prefix, inputs.actions.to(self.device))
         return FourDVLAOutput(prediction=prediction, loss=losses["loss"], losses=losses)

@@ -67,6 +67,8 @@ class Sample:
         history_offsets: offset j >= 1 (frames before now) of each history entry.
         timestep: index t of the current frame in its episode (for absolute temporal encoding).
         actions: (chunk, 7) normalised action targets, or None at inference.
+        state: (D,) float32 proprioception in the observation's units, for a model with
+            ``proprio`` (None otherwise).
     """
 
     input_ids: torch.Tensor
@@ -75,6 +77,7 @@ class Sample:
     history_offsets: list[int] = field(default_factory=list)
     timestep: int = 0
     actions: torch.Tensor | None = None
+    state: torch.Tensor | None = None
 
 
 @dataclass
@@ -85,7 +88,8 @@ class FourDVLAInputs:
     current_points (B, V, hc, wc, 3); current_point_mask (B, V, hc, wc); history_pixels
     (B, M, 3, Hh, Wh) or history_features (B, M, hh * wh, D_vision); history_points
     (B, M, hh, wh, 3); history_point_mask (B, M, hh, wh); history_offsets (B, M) long;
-    history_valid (B, M) bool (False for padding); timestep (B,) long; actions (B, chunk, 7).
+    history_valid (B, M) bool (False for padding); timestep (B,) long; actions (B, chunk, 7);
+    state (B, D) float32 (None unless every sample has one).
     """
 
     input_ids: torch.Tensor
@@ -101,6 +105,7 @@ class FourDVLAInputs:
     history_pixels: torch.Tensor | None = None
     history_features: torch.Tensor | None = None
     actions: torch.Tensor | None = None
+    state: torch.Tensor | None = None
 
     def to(self, device=None, dtype=None) -> FourDVLAInputs:
         """Move to ``device``; floating image tensors are also cast to ``dtype`` if given."""
@@ -172,6 +177,7 @@ def collate(samples: list[Sample], pad_token_id: int) -> FourDVLAInputs:
     if all(s.actions is not None for s in samples):
         actions = torch.stack([torch.as_tensor(s.actions, dtype=torch.float32) for s in samples])
     return FourDVLAInputs(
+        state=_stack_states(samples),
         input_ids=input_ids,
         attention_mask=attention_mask,
         current_pixels=current_pixels,
@@ -186,6 +192,16 @@ def collate(samples: list[Sample], pad_token_id: int) -> FourDVLAInputs:
         history_features=images if use_features else None,
         actions=actions,
     )
+
+
+def _stack_states(samples: list[Sample]) -> torch.Tensor | None:
+    """(B, D) float32 states, or None when no sample has one; a mix is an error."""
+    states = [s.state for s in samples if s.state is not None]
+    if not states:
+        return None
+    if len(states) != len(samples):
+        raise ValueError("state: some samples of the batch have a state and some do not")
+    return torch.stack([torch.as_tensor(s, dtype=torch.float32) for s in states])
 
 
 class FourDVLAProcessor:
