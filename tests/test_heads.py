@@ -292,7 +292,7 @@ TRAIN = [
 ]
 
 
-@pytest.mark.parametrize("head", ["autoregressive", "diffusion"])
+@pytest.mark.parametrize("head", HEADS)
 def test_two_training_steps_with_a_head_override(store, tmp_path, head):
     recipe = get_recipe("demo-cpu").override([*TRAIN, f"model.head={head}"])
     train(recipe, store.root, tmp_path, progress=False)
@@ -312,3 +312,20 @@ def make_obs(store) -> dict:
             "instruction": reader.instruction,
             "cameras": {"agentview": reader.frame("agentview", 0)},
         }
+
+
+def test_the_server_serves_an_autoregressive_model_that_reads_the_state(episode):
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    from test_serve import Running  # the serve extra
+
+    model = fast_model("autoregressive", views=("agentview",), proprio=True, proprio_dim=3)
+    obs = {k: episode[4][k] for k in ("instruction", "state")}
+    obs["cameras"] = {"agentview": episode[4]["cameras"]["agentview"]}
+    expected = FourDVLAPolicy(model).step(obs)
+    running = Running(model, max_message_bytes=4 << 20, max_image_side=512, max_wait_ms=20)
+    try:
+        client = WebsocketClientPolicy(host="127.0.0.1", port=running.config.port)
+        served = client.infer(obs)["actions"]
+    finally:
+        running.stop()
+    np.testing.assert_allclose(served, expected, atol=1e-6)
