@@ -13,8 +13,9 @@ the four tasks share the bowl and plate, so the instruction and the scene's layo
 trajectory. The expert succeeds 50 of 50 times on each (``benchmarks/expert_success.py``).
 
 The arms a claim rests on (single frame, uniform, MBS) run with every seed; the others with the
-first seed, reported with their intervals and not claimed from. With ``--ablate`` each history
-model is also tested with its history removed (k = 1 at test time): is the history used at all?
+first seed, reported with their intervals and not claimed from. With ``--ablate`` the seeded
+history models are also tested with their history removed (k = 1 at test time): is the history
+used at all?
 Outputs: one JSON per (arm, seed) run, then ``summary.json``, ``table.md`` and ``history.png``.
 """
 
@@ -180,8 +181,10 @@ def runs_of(protocol: HistoryProtocol, seeds: tuple[int, ...] | None = None) -> 
             name = run_name(arm.name, seed)
             recipe = protocol.recipe(arm, seed)
             facts = {"arm": arm.name, "group": arm.group, "seed": seed}
-            history = recipe.model.get("num_frames", 3) > 1
-            ablated = run_name(f"{arm.name}-{NO_HISTORY}", seed) if history else None
+            # The ablation answers "is the history used?" where a claim rests on it: the seeded
+            # arms that read history (each ablation costs an evaluation).
+            tested = arm.name in protocol.seeded and recipe.model["num_frames"] > 1
+            ablated = run_name(f"{arm.name}-{NO_HISTORY}", seed) if tested else None
             runs.append(Run(name, recipe, None, facts, name, name, ablated, without_history))
     return runs
 
