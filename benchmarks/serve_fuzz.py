@@ -293,6 +293,7 @@ class Victim(threading.Thread):
         self.phase = "warm-up"
         self.latencies: dict[str, list[float]] = {}
         self.server_ms: dict[str, list[float]] = {}  # the server's own time: queue + model
+        self.parts: dict[str, list[tuple[float, float, float]]] = {}  # queue, prepare, infer
         self.errors: list[str] = []
         self.stop = threading.Event()
 
@@ -311,6 +312,8 @@ class Victim(threading.Thread):
                 timing = reply["server_timing"]
                 inside = timing["queue_ms"] + timing["prepare_ms"] + timing["infer_ms"]
                 self.server_ms.setdefault(self.phase, []).append(inside)
+                parts = (timing["queue_ms"], timing["prepare_ms"], timing["infer_ms"])
+                self.parts.setdefault(self.phase, []).append(parts)
             except Exception as exc:  # noqa: BLE001 - counted: the goal is none
                 self.errors.append(f"{self.phase}: {type(exc).__name__}: {exc}"[:300])
                 client = None
@@ -423,6 +426,10 @@ def run(server: subprocess.Popen, port: int, stream: list[dict], args) -> dict:
         "victim_server_side_p99_ms": {
             k: float(np.percentile(v, 99)) for k, v in victim.server_ms.items() if v
         },
+        "victim_queue_prepare_infer_p50_ms": {
+            k: np.percentile(np.array(v), 50, axis=0).round(1).tolist()
+            for k, v in victim.parts.items()
+        },
         "attack_over_quiet_p99": p99.get("attack", np.nan) / p99["quiet"],
         "flood_over_quiet_p99": p99.get("flood", np.nan) / p99["quiet"],
         "server_rss_mb": {**rss, "peak sampled": max(peak), "VmHWM": hwm},
@@ -443,6 +450,7 @@ def print_report(r: dict) -> None:
     inside = r["victim_server_side_p99_ms"]
     print("victim server-side p99 (queue + model) ms: "
           + ", ".join(f"{k} {v:.1f}" for k, v in inside.items()))  # fmt: skip
+    print(f"victim queue / prepare / infer p50 ms: {r['victim_queue_prepare_infer_p50_ms']}")
     print(f"victim p99 under attack / quiet: {r['attack_over_quiet_p99']:.2f}x (goal <= 2x)")
     print(f"victim p99 under the valid-step flood / quiet: {r['flood_over_quiet_p99']:.2f}x")
     print("server RSS MB: " + ", ".join(f"{k} {v:.0f}" for k, v in r["server_rss_mb"].items()))
