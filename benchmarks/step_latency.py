@@ -1,12 +1,17 @@
-"""Per-step latency and peak memory of FourDVLAPolicy.step, three ways, side by side.
+"""Per-step latency and peak memory of FourDVLAPolicy.step for every history sampler and action
+head, side by side.
 
-- single frame: k = 1, the current frame only;
+- single frame: k = 1, the current frame only (the MLP head);
 - MBS, no cache: memory bank sampling over a window of 20, 5 history frames + current, every kept
   history frame re-encoded by the vision tower at every step;
-- MBS, cached: the same, with each frame's history features computed once, when it arrives.
+- MBS, cached: the same, with each frame's history features computed once, when it arrives;
+- uniform / grid / Q-Former / adaptive: the other samplers at the same n and k, cached
+  (``docs/ablations.md``);
+- autoregressive / diffusion head: single frame with the other heads (the paper's head table
+  compares FPS at one frame: MLP 12.6, AR 0.6, diffusion 8.7).
 
-All three run on one random-init model (the InternVL2.5-1B architecture by default, bf16, CPU;
-``--device cuda`` for a GPU) and the same synthetic calibrated RGB-D episode. Latency: the three
+All run on one random-init model (the InternVL2.5-1B architecture by default, bf16, CPU;
+``--device cuda`` for a GPU) and the same synthetic calibrated RGB-D episode. Latency: the
 policies take turns on each step in one process (rotating who goes first), so drift in the
 machine's speed hits them alike.
 Peak memory: each configuration again in its own process, so each peak is its own (resident
@@ -30,10 +35,18 @@ import sys
 import time
 from pathlib import Path
 
+# Name -> FourDVLAConfig changes over the built model (window 20, k = 6, MBS, MLP head), and
+# whether the policy caches history features.
 CONFIGS = {
-    "single frame": {"num_frames": 1, "cache_history": True},
-    "MBS, no cache": {"num_frames": 6, "cache_history": False},
-    "MBS, cached": {"num_frames": 6, "cache_history": True},
+    "single frame": ({"num_frames": 1}, True),
+    "MBS, no cache": ({}, False),
+    "MBS, cached": ({}, True),
+    "uniform": ({"sampler": "uniform"}, True),
+    "grid pooling": ({"sampler": "grid"}, True),
+    "Q-Former": ({"sampler": "qformer"}, True),
+    "adaptive": ({"sampler": "adaptive"}, True),
+    "AR head": ({"num_frames": 1, "head": "autoregressive"}, True),
+    "diffusion head": ({"num_frames": 1, "head": "diffusion"}, True),
 }
 WINDOW = 20
 
@@ -76,12 +89,13 @@ def policy_for(model, name: str):
     from fourdvla.model import FourDVLA, FourDVLAProcessor
     from fourdvla.policy import FourDVLAPolicy
 
-    setting = CONFIGS[name]
-    config = model.config.replace(num_frames=setting["num_frames"])
-    if config != model.config:
+    changes, cache_history = CONFIGS[name]
+    config = model.config.replace(**changes)
+    if config != model.config:  # the new parts (a head, a compressor) start random, as timed
         processor = FourDVLAProcessor(config, model.processor.tokenizer)
-        model = FourDVLA(config, model.vlm, processor)
-    return FourDVLAPolicy(model, cache_history=setting["cache_history"])
+        device = next(model.parameters()).device
+        model = FourDVLA(config, model.vlm, processor).to(device).eval()
+    return FourDVLAPolicy(model, cache_history=cache_history)
 
 
 def episode(args: argparse.Namespace, steps: int):
@@ -92,11 +106,12 @@ def episode(args: argparse.Namespace, steps: int):
 
 def latency(args: argparse.Namespace) -> dict:
     model = build(args)
-    names = list(CONFIGS)
+    names = args.configs
     policies = {name: policy_for(model, name) for name in names}
     times: dict[str, list[float]] = {name: [] for name in names}
     for t, obs in enumerate(episode(args, args.warmup + args.steps)):
-        for name in names[t % 3 :] + names[: t % 3]:
+        first = t % len(names)
+        for name in names[first:] + names[:first]:
             tick = time.perf_counter()
             policies[name].step(obs)
             synchronize(args.device)
@@ -189,9 +204,18 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20, help="timed steps")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    parser.add_argument(
+        "--configs",
+        default=";".join(CONFIGS),
+        help=f"separated by ';', single frame first (default: all of {'; '.join(CONFIGS)})",
+    )
     parser.add_argument("--out", help="write the results as JSON here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    args.configs = args.configs.split(";")
+    unknown = [c for c in args.configs if c not in CONFIGS]
+    if unknown or args.configs[0] != "single frame":
+        parser.error(f"--configs: unknown {unknown}, or single frame not first")
 
     if args.worker:
         if args.worker == "latency":
@@ -207,13 +231,14 @@ def main() -> None:
         cmd = [sys.executable, __file__, "--worker", worker]
         for flag in ("preset", "dtype", "views", "warmup", "steps", "threads", "device"):
             cmd += [f"--{flag}", str(getattr(args, flag))]
+        cmd += ["--configs", ";".join(args.configs)]
         print(f"running {worker} ...", file=sys.stderr, flush=True)
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
         return json.loads(out.strip().splitlines()[-1])
 
     timing = run("latency")
     results = []
-    for name in CONFIGS:
+    for name in args.configs:
         times = timing["times_ms"][name]
         results.append(
             {
@@ -240,8 +265,8 @@ def main() -> None:
         f"window {WINDOW}; median of {args.steps} steps after {args.warmup}"
     )
     print(f"memory: {memory_kind}")
-    header = f"{'config':<15} {'history':>7} {'ms/step':>9} {'x single':>9} {'paired x':>9} "
-    print(header + f"{'peak MB':>9} {'x single':>9} {'+MB over model':>15}")
+    header = f"{'config':<15} {'history':>7} {'ms/step':>9} {'steps/s':>8} {'x single':>9} "
+    print(header + f"{'paired x':>9} {'peak MB':>9} {'x single':>9} {'+MB over model':>15}")
     for r in results:
         r["latency_ratio"] = r["median_ms"] / base["median_ms"]
         # Step t of every configuration ran within seconds of the others: the median of the
@@ -249,19 +274,33 @@ def main() -> None:
         pairs = zip(r["times_ms"], base["times_ms"], strict=True)
         r["paired_ratio"] = statistics.median(mine / single for mine, single in pairs)
         r["memory_ratio"] = r["peak_mb"] / base["peak_mb"]
+        r["steps_per_s"] = 1e3 / r["median_ms"]
         print(
             f"{r['config']:<15} {r['history_frames']:>7} {r['median_ms']:>9.1f} "
-            f"{r['latency_ratio']:>9.2f} {r['paired_ratio']:>9.2f} {r['peak_mb']:>9.0f} "
-            f"{r['memory_ratio']:>9.3f} {r['peak_mb'] - r['model_mb']:>15.0f}"
+            f"{r['steps_per_s']:>8.2f} {r['latency_ratio']:>9.2f} {r['paired_ratio']:>9.2f} "
+            f"{r['peak_mb']:>9.0f} {r['memory_ratio']:>9.3f} {r['peak_mb'] - r['model_mb']:>15.0f}"
         )
-    uncached, cached = results[1], results[2]
-    print(
-        f"\ncached / single frame = {cached['latency_ratio']:.2f}x, paired per step "
-        f"{cached['paired_ratio']:.2f}x (goal <= 1.3x; the paper's "
-        f"implementation: 160.0 / 76.5 = 2.09x); no cache / single frame = "
-        f"{uncached['latency_ratio']:.2f}x; no cache / cached = "
-        f"{uncached['median_ms'] / cached['median_ms']:.2f}x"
-    )
+    by_name = {r["config"]: r for r in results}
+    if {"MBS, no cache", "MBS, cached"} <= set(by_name):
+        uncached, cached = by_name["MBS, no cache"], by_name["MBS, cached"]
+        print(
+            f"\ncached / single frame = {cached['latency_ratio']:.2f}x, paired per step "
+            f"{cached['paired_ratio']:.2f}x (goal <= 1.3x; the paper's "
+            f"implementation: 160.0 / 76.5 = 2.09x); no cache / single frame = "
+            f"{uncached['latency_ratio']:.2f}x; no cache / cached = "
+            f"{uncached['median_ms'] / cached['median_ms']:.2f}x"
+        )
+    if "AR head" in by_name:
+        print(
+            f"MLP head / AR head steps per second = {by_name['AR head']['paired_ratio']:.1f}x"
+            f" paired (the paper: 12.6 / 0.6 = 21x)"
+            + (
+                f"; MLP / diffusion = {by_name['diffusion head']['paired_ratio']:.2f}x slower for "
+                f"diffusion (the paper: 12.6 / 8.7 = 1.45x)"
+                if "diffusion head" in by_name
+                else ""
+            )
+        )
     print(
         f"components: vision tower {parts['vision_current_ms']:.0f} ms at the current size, "
         f"{parts['vision_history_ms']:.0f} ms at the history size; language model "
