@@ -14,7 +14,8 @@
   for scripts: the observation plus ``session_id`` (without one, the step is a new episode and
   nothing is kept, and it waits behind the sessions' steps), ``reset`` and ``observe``; the
   reply is ``{"actions": ...}`` (or ``{"observed": true}``; a body with ``reset`` and no
-  observation is answered ``{"reset": true}``). A client that hangs up before the reply cancels its step.
+  observation is answered ``{"reset": true}``). A client that hangs up before the reply
+  cancels its step.
 - ``GET /healthz`` (liveness) answers ``OK``, or 503 once the batcher has stopped; ``GET
   /readyz`` (readiness) is 503 also while the model thread does not answer within
   ``ready_timeout_s`` or the server is shutting down. No API documentation is served.
