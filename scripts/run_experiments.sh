@@ -1,27 +1,33 @@
 #!/usr/bin/env bash
-# The full spatial experiments in the background, resumable, one seed at a time: for each seed,
-# chaos with the 3d models' test-time ablation, then MV-Bench (they share the recordings in
-# outputs/experiments/spatial), so a cut-off session leaves whole seeds of both experiments.
-# Each finished run's JSON is committed as it lands (only the results folders), so an
+# Every experiment in the background, resumable, one seed at a time, so a cut-off session leaves
+# whole seeds: the history experiment's seed 0 (every arm), then the spatial experiments' seeds
+# (chaos with the 3d models' test-time ablation, then MV-Bench; they share the recordings in
+# outputs/experiments/spatial), then the history experiment's other seeds. Finished runs are
+# skipped. Each finished run's JSON is committed as it lands (only the results folders), so an
 # interrupted experiment continues in a later session.
 set -uo pipefail
 cd "$(dirname "$0")/.."
+RESULTS=(benchmarks/results/history benchmarks/results/chaos benchmarks/results/mvbench)
 commit_results() {
   local folders=()
-  for folder in benchmarks/results/chaos benchmarks/results/mvbench; do
+  for folder in "${RESULTS[@]}"; do
     [ -d "$folder" ] && folders+=("$folder")  # a missing path would fail the whole command
   done
   [ ${#folders[@]} -gt 0 ] || return 0
   git add "${folders[@]}" &&
-    git commit -q -m "results: spatial experiments, runs so far" -- "${folders[@]}" || true
+    git commit -q -m "results: experiments, runs so far" -- "${folders[@]}" || true
 }
 ( while sleep 300; do commit_results; done ) &
 committer=$!
 trap 'kill $committer 2>/dev/null' EXIT
+experiment() { .venv/bin/fourdvla experiment "$@" --workers 2 --ablate; }
 status=0
-for seed in 0 1 2; do
-  .venv/bin/fourdvla experiment chaos --workers 2 --ablate --seeds "$seed" &&
-    .venv/bin/fourdvla experiment mvbench --workers 2 --ablate --seeds "$seed" || { status=$?; break; }
-done
+{
+  experiment history --seeds 0 &&
+    for seed in 0 1 2; do
+      experiment chaos --seeds "$seed" && experiment mvbench --seeds "$seed" || exit $?
+    done &&
+    experiment history --seeds 1,2
+} || status=$?
 commit_results
 exit $status
