@@ -46,6 +46,8 @@ class Recipe:
         num_workers: DataLoader worker processes per training process.
         checkpoint_every / log_every: in optimizer steps.
         max_grad_norm: gradient clipping.
+        gradient_checkpointing: recompute the language model's and the vision tower's layer
+            activations in the backward pass (less memory, about a third more compute).
         seed: everything random (init, data order, augmentation) derives from it.
     """
 
@@ -70,6 +72,7 @@ class Recipe:
     checkpoint_every: int = 1000
     log_every: int = 10
     max_grad_norm: float = 1.0
+    gradient_checkpointing: bool = False
     seed: int = 0
 
     def __post_init__(self):
