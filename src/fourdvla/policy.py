@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -71,6 +72,26 @@ class FourDVLAPolicy:
         self.execute = check_execute(execute, self.config.chunk)
         self.last_offsets: list[int] = []
         self.reset()
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        checkpoint: str | Path,
+        *,
+        revision: str | None = None,
+        cache_dir: str | Path | None = None,
+        token: str | bool | None = None,
+        dtype: torch.dtype | None = None,
+        device=None,
+        **options,
+    ) -> FourDVLAPolicy:
+        """The policy of a checkpoint folder or Hub repository id (``FourDVLA.from_pretrained``:
+        ``revision``, ``cache_dir``, ``token``, ``dtype``, ``device``); ``options`` are the
+        policy's own (``cache_history``, ``phi``, ``execute``)."""
+        model = FourDVLA.from_pretrained(
+            checkpoint, dtype, device, revision=revision, cache_dir=cache_dir, token=token
+        )
+        return cls(model, **options)
 
     def reset(self) -> None:
         """Start a new episode: forget all frames and the actions still queued."""

@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import tempfile
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +35,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from transformers import AutoModel, InternVLConfig
 
+from fourdvla.model.card import CARD_FILE, model_card
 from fourdvla.model.configuration import FourDVLAConfig
 from fourdvla.model.heads import ActionPrefix, build_action_head
 from fourdvla.model.history import (
@@ -43,6 +45,7 @@ from fourdvla.model.history import (
     history_compressor,
     prune_blocks,
 )
+from fourdvla.model.hub import resolve_checkpoint, upload_checkpoint
 from fourdvla.model.processor import FourDVLAInputs, FourDVLAProcessor
 from fourdvla.model.proprio import ProprioEmbedding
 from fourdvla.model.tokenizer import build_offline_tokenizer
@@ -202,24 +205,38 @@ class FourDVLA(nn.Module):
         path: str | Path,
         dtype: torch.dtype = torch.bfloat16,
         normalizer: ActionNormalizer | None = None,
+        *,
+        revision: str | None = None,
+        cache_dir: str | Path | None = None,
+        token: str | bool | None = None,
         **overrides,
     ) -> FourDVLA:
-        """Start from a local transformers-format InternVL checkpoint folder (the ``-hf`` repos)
-        with its own tokenizer. The new 4D parts are freshly initialised."""
+        """Start from a transformers-format InternVL checkpoint (the ``-hf`` repos) with its own
+        tokenizer: a local folder or a Hub repository id such as
+        ``"OpenGVLab/InternVL2_5-1B-MPO-hf"``, resolved through huggingface_hub's cache
+        (``revision``, ``cache_dir``, ``token``, ``HF_HUB_OFFLINE``; ``hub.resolve_checkpoint``).
+        The new 4D parts are freshly initialised."""
         from transformers import AutoTokenizer, InternVLForConditionalGeneration
 
-        path = Path(path)
-        if not (path / CONFIG_FILE).exists():
+        folder = resolve_checkpoint(path, revision=revision, cache_dir=cache_dir, token=token)
+        if not (folder / CONFIG_FILE).exists():
             raise ValueError(f"path: {path} has no {CONFIG_FILE}; expected an InternVL checkpoint")
-        full = InternVLForConditionalGeneration.from_pretrained(path, dtype=dtype)
+        full = InternVLForConditionalGeneration.from_pretrained(folder, dtype=dtype)
         vlm = full.model
         del full
-        config = FourDVLAConfig(internvl=vlm.config.to_dict(), backbone=str(path), **overrides)
-        tokenizer = AutoTokenizer.from_pretrained(path)
+        # The repository id names the backbone on the Hub (the card's base_model); a local
+        # folder is named by its absolute path, which no repository id can be mistaken for.
+        from_hub = folder != Path(path).expanduser()
+        backbone = str(path) if from_hub else str(folder.resolve())
+        config = FourDVLAConfig(internvl=vlm.config.to_dict(), backbone=backbone, **overrides)
+        tokenizer = AutoTokenizer.from_pretrained(folder)
         return cls(config, vlm, FourDVLAProcessor(config, tokenizer, normalizer))
 
-    def save_pretrained(self, directory: str | Path) -> None:
-        """Write config.json, model.safetensors, the tokenizer and action_stats.json."""
+    def save_pretrained(self, directory: str | Path, **card_facts) -> None:
+        """Write config.json, model.safetensors, the tokenizer, action_stats.json and the model
+        card README.md. ``card_facts`` are what the card states that the checkpoint does not
+        record (``card.model_card``'s keywords: ``repo_id``, ``license``, ``action_units``,
+        ``action_rotation``)."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         config = self.config.to_dict()
@@ -228,12 +245,74 @@ class FourDVLA(nn.Module):
         state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
         save_file(state, directory / WEIGHTS_FILE, metadata={"format": "pt"})
         self.processor.save_pretrained(directory)
+        card = model_card(
+            FourDVLAConfig.from_dict(config),
+            self.processor.normalizer,
+            self._parameter_counts(),
+            **card_facts,
+        )
+        card.save(directory / CARD_FILE)
+
+    def _parameter_counts(self) -> dict[str, int]:
+        """Parameters of the whole model and of its parts, for the model card."""
+        parts = {
+            "total": self,
+            "vision tower": self.vlm.vision_tower,
+            "language model": self.vlm.language_model,
+        }
+        counts = {name: sum(p.numel() for p in part.parameters()) for name, part in parts.items()}
+        counts["4D parts, projector and head"] = (
+            counts["total"] - counts["vision tower"] - counts["language model"]
+        )
+        return counts
+
+    def push_to_hub(
+        self,
+        repo_id: str,
+        *,
+        commit_message: str = "Upload FourDVLA checkpoint",
+        private: bool | None = None,
+        token: str | bool | None = None,
+        branch: str | None = None,
+        create_pr: bool = False,
+        endpoint: str | None = None,
+        **card_facts,
+    ):
+        """Upload the :meth:`save_pretrained` folder, its card naming ``repo_id``, as one commit
+        to Hub model repository ``repo_id`` (created if missing; ``private`` applies to a new
+        one). ``branch`` (created if missing) or ``create_pr`` instead of main; ``token``
+        defaults to the saved login, ``endpoint`` to ``HF_ENDPOINT``. ``card_facts``: as for
+        :meth:`save_pretrained`. Returns huggingface_hub's CommitInfo (``oid``,
+        ``commit_url``, ``pr_url``)."""
+        with tempfile.TemporaryDirectory() as folder:
+            self.save_pretrained(folder, repo_id=repo_id, **card_facts)
+            return upload_checkpoint(
+                folder,
+                repo_id,
+                commit_message=commit_message,
+                private=private,
+                token=token,
+                branch=branch,
+                create_pr=create_pr,
+                endpoint=endpoint,
+            )
 
     @classmethod
     def from_pretrained(
-        cls, directory: str | Path, dtype: torch.dtype | None = None, device=None, **overrides
+        cls,
+        directory: str | Path,
+        dtype: torch.dtype | None = None,
+        device=None,
+        *,
+        revision: str | None = None,
+        cache_dir: str | Path | None = None,
+        token: str | bool | None = None,
+        **overrides,
     ) -> FourDVLA:
-        """Load a folder written by :meth:`save_pretrained` (safetensors only, never pickle).
+        """Load a folder written by :meth:`save_pretrained` (safetensors only, never pickle), or
+        a Hub repository id (``"org/name"``) of one, resolved through huggingface_hub's cache
+        (``revision``, ``cache_dir``, ``token``, ``HF_HUB_OFFLINE``; a local folder of that
+        name wins; ``hub.resolve_checkpoint``).
 
         ``overrides`` are FourDVLAConfig fields applied to the checkpoint's config (fine-tuning a
         pretrained model with other views, sizes, k, loss weights or head): the backbone always
@@ -243,7 +322,9 @@ class FourDVLA(nn.Module):
         """
         from transformers.initialization import no_init_weights
 
-        directory = Path(directory)
+        directory = resolve_checkpoint(
+            directory, revision=revision, cache_dir=cache_dir, token=token
+        )
         missing = [f for f in (CONFIG_FILE, WEIGHTS_FILE) if not (directory / f).exists()]
         if missing:
             raise ValueError(f"checkpoint: {directory} is missing {', '.join(missing)}")

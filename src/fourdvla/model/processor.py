@@ -28,6 +28,7 @@ import torch
 
 from fourdvla.geometry import crop_box, crop_rgbd, patch_points, resize_rgbd
 from fourdvla.model.configuration import FourDVLAConfig
+from fourdvla.model.hub import resolve_checkpoint
 from fourdvla.model.tokenizer import IM_END, IM_START, IMAGE_CONTEXT, IMAGE_END, IMAGE_START
 from fourdvla.normalize import ActionNormalizer
 
@@ -297,10 +298,25 @@ class FourDVLAProcessor:
             self.normalizer.save(directory / ACTION_STATS_FILE)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, config: FourDVLAConfig) -> FourDVLAProcessor:
+    def from_pretrained(
+        cls,
+        directory: str | Path,
+        config: FourDVLAConfig | None = None,
+        *,
+        revision: str | None = None,
+        cache_dir: str | Path | None = None,
+        token: str | bool | None = None,
+    ) -> FourDVLAProcessor:
+        """The processor of a checkpoint folder or Hub repository id (``hub.resolve_checkpoint``:
+        ``revision``, ``cache_dir``, ``token``): its tokenizer and action statistics, for
+        ``config`` (default: the checkpoint's config.json)."""
         from transformers import AutoTokenizer
 
-        directory = Path(directory)
+        directory = resolve_checkpoint(
+            directory, revision=revision, cache_dir=cache_dir, token=token
+        )
+        if config is None:
+            config = FourDVLAConfig.load(directory / "config.json")
         tokenizer = AutoTokenizer.from_pretrained(directory)
         stats = directory / ACTION_STATS_FILE
         normalizer = ActionNormalizer.load(stats) if stats.exists() else None
