@@ -7,6 +7,7 @@ that speaks the part of the Hub's API an upload uses (``HubUploadAPI``).
 """
 
 import base64
+import dataclasses
 import hashlib
 import importlib
 import json
@@ -30,6 +31,8 @@ from fourdvla.model.hub import resolve_checkpoint
 from fourdvla.model.tokenizer import build_offline_tokenizer
 from fourdvla.normalize import ActionNormalizer, ActionStatistics
 from fourdvla.policy import FourDVLAPolicy
+from fourdvla.train.recipes import get_recipe
+from fourdvla.train.trainer import build_model
 
 REPO = "org/tiny-4dvla"
 INTERNVL = "OpenGVLab/InternVL2_5-1B-MPO-hf"  # a tiny random InternVL under the real name
@@ -219,6 +222,17 @@ def test_from_internvl_by_repo_id(offline_cache, tmp_path):
     # A local InternVL folder is named by its absolute path, never taken for a repository.
     local = FourDVLA.from_internvl(tmp_path / "internvl", dtype=torch.float32, **SMALL)
     assert local.config.backbone == str((tmp_path / "internvl").resolve())
+
+
+def test_a_recipe_starts_from_an_internvl_repo_id(offline_cache, tmp_path):
+    reference = tiny_internvl(tmp_path / "internvl")
+    cache_snapshot(offline_cache, INTERNVL, tmp_path / "internvl", COMMIT_A)
+
+    model = build_model(dataclasses.replace(get_recipe("demo-cpu"), init_from=INTERNVL))
+    assert model.config.backbone == INTERNVL
+    expected = reference.model.language_model.state_dict()
+    for name, tensor in model.vlm.language_model.state_dict().items():
+        assert torch.equal(tensor, expected[name]), name
 
 
 # ---------------------------------------------------------------------------------- the card

@@ -8,6 +8,7 @@ import sys
 from fourdvla.cli.args import parse_indices, rig_azimuths
 from fourdvla.eval import EvalSettings, evaluate_libero, evaluate_mvbench
 from fourdvla.eval.report import azimuth_table, overall_summary, task_table
+from fourdvla.model.hub import resolve_checkpoint
 
 
 def eval_command(args: argparse.Namespace) -> int:
@@ -30,8 +31,10 @@ def eval_command(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> dict:
+    # A Hub repository id becomes its cached snapshot here, once: the workers load that folder
+    # and the settings hash its weights.
     settings = EvalSettings(
-        args.checkpoint,
+        resolve_checkpoint(args.checkpoint),
         args.out,
         height=args.size,
         width=args.size,

@@ -191,7 +191,10 @@ def add_eval(commands) -> None:
         commands, "eval", "eval:eval_command", help="closed-loop evaluation (needs the sim extra)"
     )
     ev.add_argument("benchmark", choices=["libero", "mvbench"])
-    ev.add_argument("checkpoint", help="a from_pretrained folder (a run's model/ or checkpoint)")
+    ev.add_argument(
+        "checkpoint",
+        help="a from_pretrained folder (a run's model/ or checkpoint) or a Hub repository id",
+    )
     ev.add_argument("--out", required=True, help="results folder (resumes if it has results)")
     ev.add_argument("--suite", default="libero_spatial")
     ev.add_argument("--tasks", default="", help="task indices (default: all)")
@@ -268,7 +271,7 @@ def add_serve(commands) -> None:
         help="serve a checkpoint to robots (websocket + HTTP)",
         allow_abbrev=False,  # else --api-key would pass as --api-key-file's abbreviation
     )
-    sv.add_argument("checkpoint")
+    sv.add_argument("checkpoint", help="a from_pretrained folder or a Hub repository id")
     sv.add_argument("--host", default="127.0.0.1")
     sv.add_argument("--port", type=int, default=8000)
     sv.add_argument(

@@ -39,6 +39,7 @@ from fourdvla.data.shards import ShardStream, is_sharded
 from fourdvla.data.store import EpisodeStore
 from fourdvla.durable import fsync_dir, replace_dir, write_atomic
 from fourdvla.model import FourDVLA
+from fourdvla.model.hub import resolve_checkpoint
 from fourdvla.train.recipes import Recipe
 
 CHECKPOINTS = "checkpoints"
@@ -52,7 +53,7 @@ def build_model(recipe: Recipe) -> FourDVLA:
     """The recipe's model: a fourdvla checkpoint, a local InternVL checkpoint, or a preset."""
     dtype = torch.float32  # master weights; bf16 comes from autocast
     if recipe.init_from:
-        path = Path(recipe.init_from)
+        path = resolve_checkpoint(recipe.init_from)  # a folder, or a Hub repository's snapshot
         config = path / "config.json"
         if not config.exists():
             raise ValueError(f"init_from: {path} has no config.json")
@@ -61,7 +62,8 @@ def build_model(recipe: Recipe) -> FourDVLA:
             # model fields; parts the new fields resize start from the recipe's seed.
             torch.manual_seed(recipe.seed)
             return FourDVLA.from_pretrained(path, dtype=dtype, **recipe.model)
-        return FourDVLA.from_internvl(path, dtype=dtype, **recipe.model)
+        # By its own name: a repository id names the backbone in the config and the model card.
+        return FourDVLA.from_internvl(recipe.init_from, dtype=dtype, **recipe.model)
     return FourDVLA.from_preset(recipe.preset, dtype=dtype, seed=recipe.seed, **recipe.model)
 
 
