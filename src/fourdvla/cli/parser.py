@@ -300,3 +300,19 @@ def add_serve(commands) -> None:
     sv.add_argument("--tls-keyfile", help="the certificate's private key (PEM)")
     sv.add_argument("--device", default=None, help="e.g. cuda (default: where it loads)")
     sv.add_argument("--dtype", choices=["float32", "bfloat16"], default=None)
+    sv.add_argument(
+        "--cameras",
+        help="calibration file (YAML or JSON: K, cam_to_base or cam_to_ee per camera), so "
+        "requests may leave K and cam_to_base out (docs/serving.md)",
+    )
+    sv.add_argument(
+        "--adapter",
+        choices=("native", "openpi-libero", "openvla"),
+        default="native",
+        help="the peer protocol: openpi's LIBERO harness on the websocket, or OpenVLA's "
+        "deploy.py on POST /act (both need --cameras)",
+    )
+    sv.add_argument("--record", help="episode store to record every session's episodes into")
+    sv.add_argument(
+        "--record-max-mb", type=int, default=10240, help="stop recording past this size (MB)"
+    )

@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import torch
 
+from fourdvla.calibration import load_calibration
+from fourdvla.eval.runner import checkpoint_hash
 from fourdvla.model import FourDVLA
 
 
 def serve_command(args: argparse.Namespace) -> int:
     """Serve a checkpoint over websocket (openpi protocol) and HTTP."""
+    from fourdvla.serve.adapters import make_adapter
     from fourdvla.serve.config import ServeConfig, read_api_key  # the serve extra
+    from fourdvla.serve.record import Recorder
     from fourdvla.serve.server import serve  # the serve extra: fastapi, json-numpy
 
     config = ServeConfig(
@@ -34,7 +39,22 @@ def serve_command(args: argparse.Namespace) -> int:
         tls_keyfile=args.tls_keyfile,
     )
     dtype = getattr(torch, args.dtype) if args.dtype else None
+    # The file is checked before the model loads (minutes for a large one), its camera names
+    # against the model's views once it has.
+    calibration = load_calibration(args.cameras) if args.cameras else None
+    about = {"checkpoint": args.checkpoint}
+    if (Path(args.checkpoint) / "model.safetensors").exists():
+        about["checkpoint_sha256"] = checkpoint_hash(args.checkpoint)
+    recorder = None
+    if args.record:
+        recorder = Recorder(
+            args.record, args.record_max_mb << 20, about={**about, "adapter": args.adapter}
+        )
     serve(
-        lambda: FourDVLA.from_pretrained(args.checkpoint, dtype=dtype, device=args.device), config
+        lambda: FourDVLA.from_pretrained(args.checkpoint, dtype=dtype, device=args.device),
+        config,
+        lambda model: make_adapter(args.adapter, model, calibration),
+        recorder,
+        about,
     )
     return 0

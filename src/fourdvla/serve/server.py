@@ -16,6 +16,10 @@
   reply is ``{"actions": ...}`` (or ``{"observed": true}``; a body with ``reset`` and no
   observation is answered ``{"reset": true}``). A client that hangs up before the reply
   cancels its step.
+- ``--adapter`` (``fourdvla.serve.adapters``) makes the websocket speak openpi's LIBERO harness
+  or ``/act`` OpenVLA's ``deploy.py``; ``--cameras`` fills in the calibration a request leaves
+  out (``fourdvla.calibration``); ``--record`` writes every session's episodes
+  (``fourdvla.serve.record``).
 - ``GET /healthz`` (liveness) answers ``OK``, or 503 once the batcher has stopped; ``GET
   /readyz`` (readiness) is 503 also while the model thread does not answer within
   ``ready_timeout_s`` or the server is shutting down. No API documentation is served.
@@ -39,17 +43,18 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import Executor
 
-import json_numpy  # writes the replies; the bodies are read strictly (wire.from_json)
 from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from fourdvla.observation import ACTION_DIM
 from fourdvla.policy import FourDVLAPolicy
 from fourdvla.serve import wire
+from fourdvla.serve.adapters import HttpStreams, Native, Stream
 from fourdvla.serve.batcher import Batcher, MainThreadExecutor, Unavailable, model_thread
 from fourdvla.serve.config import LOCAL_HOSTS, ServeConfig
 from fourdvla.serve.limits import Admission, BodyTooLarge, check_sizes
 from fourdvla.serve.limits import read_body as _read_body
+from fourdvla.serve.record import Recorder
 from fourdvla.serve.sessions import EvictedSession, HttpSessions, UnknownSession
 from fourdvla.serve.transport import Guard, uvicorn_config
 
@@ -91,15 +96,27 @@ def metadata(model) -> dict:
     }
 
 
-def create_app(model, config: ServeConfig, executor: Executor | None = None):
+def create_app(
+    model,
+    config: ServeConfig,
+    executor: Executor | None = None,
+    adapter: Native | None = None,
+    recorder: Recorder | None = None,
+    about: dict | None = None,
+):
     """The FastAPI application serving ``model``, run on ``executor`` (the thread that loaded it;
-    see ``serve``). (FastAPI reads the endpoints' annotations, so ``Request`` and ``WebSocket``
-    are imported at module level.)"""
+    see ``serve``), speaking ``adapter``'s protocol (``fourdvla.serve.adapters``; the native one
+    by default, which also applies its calibration); ``recorder`` writes every session's
+    episodes; ``about`` joins the metadata (the checkpoint's identity). (FastAPI reads the
+    endpoints' annotations, so ``Request`` and ``WebSocket`` are imported at module level.)"""
+    adapter = adapter or Native(model)
 
     @contextlib.asynccontextmanager
     async def lifespan(app):
         app.state.loop = asyncio.get_running_loop()  # for the shutdown, from the main thread
         yield
+        if recorder is not None:  # after the connections closed: their episodes are queued
+            await asyncio.get_running_loop().run_in_executor(None, recorder.close)
 
     app = FastAPI(
         title="fourdvla policy server",
@@ -119,7 +136,8 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
     )
     admission = Admission(model.processor, config, model.config.views)
     sessions = HttpSessions(model, config.max_http_sessions, config.session_idle_s)
-    info = metadata(model)
+    info = {**metadata(model), **adapter.metadata(), **(about or {})}
+    streams = HttpStreams(adapter, recorder)
     app.state.batcher, app.state.sessions = batcher, sessions
 
     @app.get("/healthz")
@@ -139,7 +157,12 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
     async def websocket(ws: WebSocket):
         await ws.accept()
         await ws.send_bytes(wire.pack(info))
-        await _websocket_episode(ws, FourDVLAPolicy(model), batcher, admission, config)
+        recording = recorder and recorder.recording("websocket", adapter.views)
+        stream = Stream(adapter, recording, "websocket")
+        try:
+            await _websocket_episode(ws, FourDVLAPolicy(model), stream, batcher, admission, config)
+        finally:
+            stream.close()
 
     @app.post("/sessions")
     async def open_session():
@@ -152,14 +175,13 @@ def create_app(model, config: ServeConfig, executor: Executor | None = None):
     async def act(request: Request):
         try:
             body = await _read_body(request, config.max_message_bytes, config.body_timeout_s)
-            payload, observation = await admission(
-                wire.from_json, body, lambda p: _from_http(p, model.config.views)
-            )
+            payload, observation = await admission(wire.from_json, body, adapter.http_observation)
             session = sessions.get(payload["session_id"]) if "session_id" in payload else None
+            stream = streams.of(session.policy) if session is not None else Stream(adapter)
             reply = await _unless_client_leaves(
-                request, _act(payload, observation, session, batcher)
+                request, _act(observation, session, stream, batcher)
             )
-            return Response(json_numpy.dumps(reply), media_type="application/json")
+            return Response(adapter.http_body(payload, reply), media_type="application/json")
         except Exception as exc:  # noqa: BLE001 - a bad request is answered, never fatal
             return _http_error(exc)
 
@@ -212,25 +234,19 @@ def _http_error(exc: Exception) -> Response:
     return JSONResponse({"error": _error_text(exc)[0]}, status_code=status)
 
 
-async def _websocket_reply(message: dict, policy, batcher: Batcher, admission) -> bytes:
+async def _websocket_reply(message: dict, policy, stream, batcher: Batcher, admission) -> bytes:
     """The reply to one websocket message; raises for a bad request or a failed step."""
     data = message.get("bytes")
     if data is None:
         raise wire.WireError("expected a binary msgpack message, got text")
     max_bytes = admission.config.max_message_bytes
-    _, observation = await admission(lambda d: wire.unpack(d, max_bytes), data)
-    if isinstance(observation, dict) and observation.get("reset"):
-        policy.reset()
-        if "cameras" not in observation:
-            return wire.pack({"reset": True})
-    if isinstance(observation, dict) and observation.get("observe"):
-        timing = await batcher.observe(policy, observation)
-        return wire.pack({"observed": True, "server_timing": timing})
-    actions, timing = await batcher.step(policy, observation)
-    return wire.pack({"actions": actions, "server_timing": timing})
+    _, observation = await admission(
+        lambda d: wire.unpack(d, max_bytes), data, stream.adapter.websocket_observation
+    )
+    return wire.pack(await stream.answer(policy, observation, batcher))
 
 
-async def _websocket_episode(ws: WebSocket, policy, batcher: Batcher, admission, config):
+async def _websocket_episode(ws: WebSocket, policy, stream, batcher: Batcher, admission, config):
     """Answer one websocket connection's messages until it closes, falls silent for
     ``ws_idle_s`` or sends something wrong. While a step runs the next message is already
     awaited, so that a hang-up cancels the step (the session is gone with the connection)."""
@@ -249,7 +265,9 @@ async def _websocket_episode(ws: WebSocket, policy, batcher: Batcher, admission,
             received = None
             if message["type"] == "websocket.disconnect":
                 return
-            work = asyncio.ensure_future(_websocket_reply(message, policy, batcher, admission))
+            work = asyncio.ensure_future(
+                _websocket_reply(message, policy, stream, batcher, admission)
+            )
             received = asyncio.ensure_future(ws.receive())
             await asyncio.wait({work, received}, return_when=asyncio.FIRST_COMPLETED)
             if not work.done() and _hung_up(received):
@@ -301,44 +319,23 @@ async def _unless_client_leaves(request: Request, work):
     return task.result()
 
 
-async def _act(payload: dict, observation: dict | None, session, batcher: Batcher) -> dict:
+async def _act(observation: dict, session, stream, batcher: Batcher) -> dict:
     """One POST /act: reset, observe or step the session (a one-off episode without one)."""
     policy = session.policy if session is not None else FourDVLAPolicy(batcher.model)
     async with session.lock if session is not None else contextlib.nullcontext():
-        if payload.get("reset"):
-            policy.reset()
-        if observation is None:
-            return {"reset": True}  # a reset on its own, as on websockets
-        if payload.get("observe"):
-            return {"observed": True, "server_timing": await batcher.observe(policy, observation)}
-        actions, timing = await batcher.step(policy, observation, anonymous=session is None)
-        return {"actions": actions, "server_timing": timing}
+        return await stream.answer(policy, observation, batcher, anonymous=session is None)
 
 
-def _from_http(payload, views) -> dict | None:
-    """The contract observation of a /act body (None for a reset on its own): either the
-    contract's own form (``instruction`` + ``cameras``), or OpenVLA's flat form for one view
-    (``image`` plus ``depth``, ``K``, ``cam_to_base`` and ``instruction``)."""
-    if not isinstance(payload, dict):
-        raise ValueError("body must be a JSON object")
-    if "cameras" in payload:
-        return {k: payload[k] for k in ("instruction", "cameras", "state") if k in payload}
-    if "image" in payload:
-        if len(views) != 1:
-            raise ValueError(f"image: this model needs cameras {list(views)}; send 'cameras'")
-        camera = {"rgb": payload["image"]}
-        for key in ("depth", "K", "cam_to_base"):
-            if key in payload:
-                camera[key] = payload[key]
-        return {"instruction": payload.get("instruction"), "cameras": {views[0]: camera}}
-    if payload.get("reset"):
-        return None
-    raise ValueError("body: needs 'cameras' (or 'image' for a one-view model) and 'instruction'")
-
-
-def serve(load_model: Callable[[], object], config: ServeConfig) -> None:
+def serve(
+    load_model: Callable[[], object],
+    config: ServeConfig,
+    make_adapter: Callable[[object], Native] | None = None,
+    recorder: Recorder | None = None,
+    about: dict | None = None,
+) -> None:
     """Load the model with ``load_model()`` and serve it until SIGTERM (drained: the steps in
     flight are answered within ``shutdown_grace_s``, new ones refused) or Ctrl-C (at once).
+    ``make_adapter(model)`` gives the protocol (``create_app``'s ``adapter``).
 
     The main thread loads the model and then runs every forward pass and history encode
     (``MainThreadExecutor``); the HTTP / websocket server runs its event loop on a second thread.
@@ -346,8 +343,9 @@ def serve(load_model: Callable[[], object], config: ServeConfig) -> None:
     import uvicorn  # the serve extra; only running a server needs it
 
     model = load_model()
+    adapter = make_adapter(model) if make_adapter is not None else None
     executor = MainThreadExecutor()
-    app = create_app(model, config, executor)
+    app = create_app(model, config, executor, adapter, recorder, about)
     batcher = app.state.batcher
     server = uvicorn.Server(uvicorn_config(app, config, timeout_graceful_shutdown=2))
     http = threading.Thread(target=server.run, name="fourdvla-http", daemon=True)
@@ -381,3 +379,5 @@ def serve(load_model: Callable[[], object], config: ServeConfig) -> None:
     finally:
         server.should_exit = True
         http.join(timeout=config.shutdown_grace_s + 5)
+        if recorder is not None:  # Ctrl-C skips the application's shutdown
+            recorder.close()
