@@ -1,6 +1,7 @@
 """Calibration as deploy-time configuration: the file's checks, and a server that fills in K,
 cam_to_base (fixed and eye-in-hand) and missing depth, giving the in-process actions."""
 
+import json
 import logging
 import socket
 import threading
@@ -188,8 +189,6 @@ def write(tmp_path, content, name="cams.yaml"):
 
 
 def test_a_json_file_reads_as_the_yaml_one(tmp_path, episode):
-    import json
-
     data = cell(episode)
     from_yaml = load_calibration(write(tmp_path, data))
     from_json = load_calibration(write(tmp_path, json.dumps(data), "cams.json"))
@@ -262,3 +261,141 @@ def test_serve_refuses_a_bad_file_before_loading_and_a_view_the_model_lacks(
         "cameras.wrist: not a view of the model (its views: ['agentview'])"
         in capsys.readouterr().err
     )
+
+
+def synthetic_store(root, episode) -> str:
+    """The synthetic episode as a simulator episode of a store (its calibration is the truth),
+    with the end-effector pose as its proprioception."""
+    from fourdvla.data.store import Episode, EpisodeStore
+
+    cameras = {
+        name: {
+            key: np.stack([o["cameras"][name][key] for o in episode])
+            for key in ("rgb", "depth", "K", "cam_to_base")
+        }
+        for name in ("agentview", "wrist")
+    }
+    EpisodeStore(root, create=True).write(
+        "synthetic",
+        Episode(
+            instruction=episode[0]["instruction"],
+            actions=np.zeros((len(episode), 7), np.float32),
+            cameras=cameras,
+            timestamps=np.arange(len(episode)) / 10.0,
+            proprio=np.stack([ee_state(o) for o in episode]),
+            metadata={"simulator": "fourdvla.synthetic (ray-cast)", "control_hz": 10},
+        ),
+    )
+    return str(root)
+
+
+def test_calib_check_against_the_truth(tmp_path, episode, capsys):
+    import imageio.v3 as iio
+
+    store = synthetic_store(tmp_path / "store", episode)
+    right = write(tmp_path, cell(episode))
+    out = tmp_path / "right"
+    assert main(["calib", "check", "--cameras", str(right), store, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "against the simulator's truth" in printed and "agentview" in printed
+    report = json.loads((out / "calib_check.json").read_text())
+    for name in ("agentview", "wrist"):
+        camera = report["cameras"][name]
+        # float32 proprioception: the wrist pose is right to about 1e-7 m
+        assert camera["error_px"]["max"] < 1e-3 and camera["position_error_m"]["max"] < 1e-6
+        assert camera["in_view_fraction"] == 1.0  # the hand is in front of both cameras
+    assert {"overlay_agentview.png", "overlay_wrist.png", "overlay.mp4", "pointcloud.png"} <= set(
+        report["outputs"]
+    )
+    video = iio.imread(out / "overlay.mp4", plugin="pyav")
+    assert video.shape[0] == len(episode) and video.shape[2] >= 2 * 256  # both cameras, enlarged
+    cloud = iio.imread(out / "pointcloud.png")
+    assert cloud.shape[:2] == (550, 1100) and cloud.std() > 10  # something is drawn
+    # The red cross is drawn where the hand projects: the overlay differs from the frames there.
+    overlay = iio.imread(out / "overlay_agentview.png")
+    assert (overlay[..., 0] == 255).any() and (overlay[..., 1] == 40).any()
+
+    # The front camera 5 cm off along its own x axis: the reported error is the pinhole's.
+    shifted = cell(episode)
+    pose = np.array(shifted["cameras"]["agentview"]["cam_to_base"])
+    pose[:3, 3] += 0.05 * pose[:3, 0]
+    shifted["cameras"]["agentview"]["cam_to_base"] = pose.tolist()
+    wrong = tmp_path / "wrong"
+    main(
+        [
+            "calib",
+            "check",
+            "--cameras",
+            str(write(tmp_path, shifted, "wrong.yaml")),
+            store,
+            "--out",
+            str(wrong),
+        ]
+    )
+    camera = json.loads((wrong / "calib_check.json").read_text())["cameras"]["agentview"]
+    errors = []
+    for obs in episode:  # independently: pinhole projection by hand, both poses
+        truth = obs["cameras"]["agentview"]
+        K = truth["K"]
+        uvs = []
+        for cam_to_base in (truth["cam_to_base"], pose):
+            p = np.linalg.inv(cam_to_base) @ np.append(obs["state"], 1.0)
+            uvs.append((K @ p[:3])[:2] / p[2])
+        errors.append(np.linalg.norm(uvs[0] - uvs[1]))
+    assert camera["error_px"]["mean"] == pytest.approx(np.mean(errors), rel=1e-6)
+    assert camera["error_px"]["max"] == pytest.approx(np.max(errors), rel=1e-6)
+    assert camera["error_px"]["mean"] > 3  # a few pixels at this size: visible
+    assert camera["position_error_m"]["max"] == pytest.approx(0.05, rel=1e-6)
+
+
+@pytest.mark.slow
+def test_calib_check_on_a_libero_episode(tmp_path, capsys):
+    """A recorded LIBERO episode: a file made from its first step's truth (the wrist's hand-eye
+    from the proprioception) fits every step, and the hand is in the front camera's view."""
+    pytest.importorskip("libero.libero", reason="needs the sim extra")
+    from fourdvla.data.libero import libero_episode
+    from fourdvla.data.store import EpisodeStore
+    from fourdvla.sim.env import LiberoEnv
+    from fourdvla.sim.rollout import rollout
+
+    env = LiberoEnv(
+        "libero_spatial",
+        0,
+        ("agentview", "robot0_eye_in_hand"),
+        height=64,
+        width=64,
+        hard_reset=False,
+    )
+    moves = np.tile(np.float32([0.6, 0.3, -0.6, 0, 0, 0.3, 1]), (12, 1))  # sweep and turn the hand
+    run = rollout(env, 0, actions=moves)
+    episode = libero_episode(env, run.states, run.actions, np.arange(len(run.actions)), run.success)
+    env.close()
+    EpisodeStore(tmp_path / "store", create=True).write("libero", episode)
+    front, wrist = episode.cameras["agentview"], episode.cameras["robot0_eye_in_hand"]
+    pose0 = np.eye(4)
+    pose0[:3, :3] = Rotation.from_euler("xyz", episode.proprio[0, 3:6]).as_matrix()
+    pose0[:3, 3] = episode.proprio[0, :3]
+    data = {
+        "cameras": {
+            "agentview": {
+                "image_size": [64, 64],
+                "K": front["K"][0].tolist(),
+                "cam_to_base": front["cam_to_base"][0].tolist(),
+            },
+            "robot0_eye_in_hand": {
+                "image_size": [64, 64],
+                "K": wrist["K"][0].tolist(),
+                "cam_to_ee": (np.linalg.inv(pose0) @ wrist["cam_to_base"][0]).tolist(),
+            },
+        }
+    }
+    out = tmp_path / "out"
+    argv = ["calib", "check", "--cameras", str(write(tmp_path, data)), str(tmp_path / "store")]
+    assert main([*argv, "--out", str(out)]) == 0
+    report = json.loads((out / "calib_check.json").read_text())
+    assert report["truth"] and report["steps"] == 12
+    assert report["cameras"]["agentview"]["error_px"]["max"] < 1e-6
+    assert report["cameras"]["agentview"]["in_view_fraction"] == 1.0
+    hand = report["cameras"]["robot0_eye_in_hand"]
+    # The hand moved and turned, yet its camera follows from the state (float32 proprio).
+    assert hand["position_error_m"]["max"] < 1e-4 and hand["rotation_error_deg"]["max"] < 0.05

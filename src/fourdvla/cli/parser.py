@@ -16,6 +16,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval(commands)
     add_experiments(commands)
     add_serve(commands)
+    add_calib(commands)
     return parser
 
 
@@ -261,6 +262,22 @@ def add_experiments(commands) -> None:
     exp.add_argument(
         "--report", action="store_true", help="summarise the finished runs only; run nothing"
     )
+
+
+def add_calib(commands) -> None:
+    calib = commands.add_parser("calib", help="check a camera calibration file")
+    calib_commands = calib.add_subparsers(dest="calib_command", required=True)
+    check = _command(
+        calib_commands,
+        "check",
+        "calib:check_command",
+        help="project the end effector into every camera of an episode: overlays, a video, the "
+        "base-frame point cloud, and on simulator episodes the error against the truth",
+    )
+    check.add_argument("episode_or_store", help="an episode .h5 file or an episode store")
+    check.add_argument("--cameras", required=True, help="the calibration file (YAML or JSON)")
+    check.add_argument("--episode", help="which episode of a store (default: the first)")
+    check.add_argument("--out", help="default outputs/calib_check/<episode>")
 
 
 def add_serve(commands) -> None:

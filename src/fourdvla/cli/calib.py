@@ -1,0 +1,37 @@
+"""``fourdvla calib check``: a calibration file against a stored episode."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from fourdvla.calib import check_calibration, open_episode
+from fourdvla.calibration import load_calibration
+
+
+def check_command(args: argparse.Namespace) -> int:
+    """Project the end effector into every calibrated camera of an episode; print the errors."""
+    calibration = load_calibration(args.cameras)
+    with open_episode(args.episode_or_store, args.episode) as reader:
+        out = Path(args.out) if args.out else Path("outputs/calib_check") / reader.path.stem
+        report = check_calibration(calibration, reader, out)
+    truth = (
+        "against the simulator's truth"
+        if report["truth"]
+        else "(no truth: not a simulator episode)"
+    )
+    print(f"{report['episode']}: {report['steps']} steps, end effector projected {truth}")
+    for name, camera in report["cameras"].items():
+        line = f"  {name:<20} in view {100 * camera['in_view_fraction']:5.1f}% of the steps"
+        if report["truth"]:
+            line += (
+                f"; reprojection error mean {camera['error_px']['mean']:.2f} px, max "
+                f"{camera['error_px']['max']:.2f} px; camera position off by "
+                f"{camera['position_error_m']['mean']:.4f} m, orientation by "
+                f"{camera['rotation_error_deg']['mean']:.3f} deg"
+            )
+        print(line)
+    if report["not_calibrated"]:
+        print(f"  not in the file: {', '.join(report['not_calibrated'])}")
+    print(f"wrote {', '.join(report['outputs'])} to {out}")
+    return 0
