@@ -1,0 +1,285 @@
+"""Peer clients, unmodified: openpi's WebsocketClientPolicy speaking its LIBERO harness's keys,
+and OpenVLA's deploy.py convention (json-numpy over HTTP), against ``fourdvla serve``'s adapters,
+giving the in-process policy's actions on the same inputs."""
+
+import json
+import socket
+import threading
+import time
+
+import httpx
+import json_numpy
+import numpy as np
+import pytest
+import uvicorn
+from helpers import randomise_spatial_embedding, small_model
+from openpi_client import image_tools
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from scipy.spatial.transform import Rotation
+
+from fourdvla.calibration import parse_calibration
+from fourdvla.geometry import resize_depth, resize_intrinsics
+from fourdvla.policy import FourDVLAPolicy
+from fourdvla.serve.adapters import make_adapter
+from fourdvla.serve.config import ServeConfig
+from fourdvla.serve.server import create_app
+from fourdvla.serve.transport import uvicorn_config
+from fourdvla.synthetic import synthetic_episode
+
+BASE_IN_WORLD = np.array([-0.66, 0.0, 0.912])  # LIBERO's robot0_base in the simulator's world
+EE_ROTATION = Rotation.from_euler("xyz", [np.pi, 0.0, 0.3])
+SIZE = 224  # the harness's resize_size
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Served:
+    """A real uvicorn server with the library's settings, in a thread."""
+
+    def __init__(self, model, adapter, **options):
+        self.config = ServeConfig(port=free_port(), **options)
+        self.app = create_app(model, self.config, adapter=adapter)
+        self.server = uvicorn.Server(uvicorn_config(self.app, self.config, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        deadline = time.time() + 30
+        while not self.server.started:
+            assert time.time() < deadline
+            time.sleep(0.02)
+        self.url = f"http://127.0.0.1:{self.config.port}"
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.server.should_exit = True
+        self.thread.join(timeout=20)
+
+
+def ee_pose(observation) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = EE_ROTATION.as_matrix(), observation["state"]
+    return pose
+
+
+@pytest.fixture(scope="module")
+def libero_like():
+    """A synthetic cell rendered as LIBERO renders (256 x 256, upright: the project's view)."""
+    return synthetic_episode(steps=40, size=(256, 256))
+
+
+def cell(first, views, world: bool) -> dict:
+    world_to_base = np.eye(4)
+    world_to_base[:3, 3] = -BASE_IN_WORLD
+    data = {"cameras": {}}
+    for view in views:
+        camera = first["cameras"][view]
+        entry = {"image_size": [256, 256], "K": camera["K"].tolist()}
+        if view == "wrist":
+            entry["cam_to_ee"] = (np.linalg.inv(ee_pose(first)) @ camera["cam_to_base"]).tolist()
+        else:
+            entry["cam_to_base"] = camera["cam_to_base"].tolist()
+        data["cameras"][view] = entry
+    if world:
+        data["end_effector"] = {"state_to_base": world_to_base.tolist()}
+    return data
+
+
+def harness_element(observation, prompt=None) -> dict:
+    """What openpi's examples/libero/main.py sends: robosuite's bottom-up render turned by 180
+    degrees, resize_with_pad to 224, the world-frame state with axis-angle, and the prompt."""
+    images = []
+    for view in ("agentview", "wrist"):
+        robosuite = observation["cameras"][view]["rgb"][::-1]  # MuJoCo's bottom-up image
+        img = np.ascontiguousarray(robosuite[::-1, ::-1])
+        images.append(image_tools.convert_to_uint8(image_tools.resize_with_pad(img, SIZE, SIZE)))
+    state = np.concatenate(
+        [observation["state"] + BASE_IN_WORLD, EE_ROTATION.as_rotvec(), [0.039, -0.039]]
+    )
+    return {
+        "observation/image": images[0],
+        "observation/wrist_image": images[1],
+        "observation/state": state,
+        "prompt": prompt or observation["instruction"],
+    }
+
+
+def contract(observation, instruction=None) -> dict:
+    """The same inputs in the project's contract, computed from the upright images: resized
+    with openpi's own resize (224 x 224 from 256 x 256: no padding), K scaled, no depth (the
+    harness sends none), the cameras' true poses."""
+    cameras = {}
+    for view, camera in observation["cameras"].items():
+        rgb = image_tools.resize_with_pad(camera["rgb"], SIZE, SIZE)
+        cameras[view] = {
+            "rgb": rgb,
+            "depth": np.zeros(rgb.shape[:2], np.float32),
+            "K": resize_intrinsics(camera["K"], (256, 256), (SIZE, SIZE)),
+            "cam_to_base": camera["cam_to_base"],
+        }
+    return {"instruction": instruction or observation["instruction"], "cameras": cameras}
+
+
+def libero_actions(chunk: np.ndarray) -> np.ndarray:
+    """The project's actions in LIBERO's convention: in LIBERO the base has the world's
+    orientation (the deltas stay), the gripper 0 / 1 becomes -1 / +1."""
+    out = chunk.astype(np.float64).copy()
+    out[:, 6] = np.where(chunk[:, 6] > 0.5, 1.0, -1.0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def two_view_model():
+    model = small_model(views=("agentview", "wrist"), window=5, num_frames=3, chunk=5)
+    randomise_spatial_embedding(model)
+    return model
+
+
+def test_openpi_libero_harness_unmodified(two_view_model, libero_like):
+    model = two_view_model
+    calibration = parse_calibration(cell(libero_like[0], model.config.views, world=True))
+    adapter = make_adapter("openpi-libero", model, calibration)
+    # The premise of mirroring back: openpi's resize commutes with the mirror, exactly.
+    first = libero_like[0]["cameras"]["agentview"]["rgb"]
+    np.testing.assert_array_equal(
+        harness_element(libero_like[0])["observation/image"][:, ::-1],
+        image_tools.resize_with_pad(first, SIZE, SIZE),
+    )
+    with Served(model, adapter) as served:
+        client = WebsocketClientPolicy(host="127.0.0.1", port=served.config.port)  # no reset, ever
+        assert client.get_server_metadata()["action_shape"] == [5, 7]
+        reference = FourDVLAPolicy(model)
+        # One episode (the hand moves 1.1 cm between requests), then the harness's next episode
+        # on the same connection: the scene reset, the hand back at its start (35 cm away).
+        sequence = [(30, None), (31, None), (32, None), (0, "reset"), (1, None)]
+        for index, expect in sequence:
+            if expect == "reset":
+                continued = FourDVLAPolicy(model)  # what a leaked history would give
+                for i in (30, 31, 32, 0):
+                    leaked = continued.step(contract(libero_like[i]))
+                reference.reset()
+            chunk = client.infer(harness_element(libero_like[index]))["actions"]
+            assert len(chunk) >= 5  # the harness's own assert
+            expected = libero_actions(reference.step(contract(libero_like[index])))
+            np.testing.assert_allclose(chunk, expected, atol=1e-5)
+            if expect == "reset":
+                assert np.abs(chunk - libero_actions(leaked)).max() > 1e-4
+        # A new prompt is a new task: a new episode too.
+        chunk = client.infer(harness_element(libero_like[2], prompt="open the drawer"))["actions"]
+        reference.reset()
+        expected = reference.step(contract(libero_like[2], instruction="open the drawer"))
+        np.testing.assert_allclose(chunk, libero_actions(expected), atol=1e-5)
+        # {"reset": True} is the exact way.
+        assert client.infer({"reset": True}) == {"reset": True}
+        reference.reset()
+        chunk = client.infer(harness_element(libero_like[3], prompt="open the drawer"))["actions"]
+        expected = reference.step(contract(libero_like[3], instruction="open the drawer"))
+        np.testing.assert_allclose(chunk, libero_actions(expected), atol=1e-5)
+        # The reply names the missing depth; given depth in the extra keys, it is used.
+        element = harness_element(libero_like[4], prompt="open the drawer")
+        assert client.infer(element)["missing_depth"] == ["agentview", "wrist"]
+        robosuite_depth = libero_like[5]["cameras"]["agentview"]["depth"][::-1]
+        sent = resize_depth(np.ascontiguousarray(robosuite_depth[::-1, ::-1]), (SIZE, SIZE))
+        element = harness_element(libero_like[5], prompt="open the drawer")
+        element["observation/image_depth"] = sent
+        reply = client.infer(element)
+        reference.step(contract(libero_like[4], instruction="open the drawer"))
+        with_depth = contract(libero_like[5], instruction="open the drawer")
+        with_depth["cameras"]["agentview"]["depth"] = sent[:, ::-1]  # laid out as its image
+        np.testing.assert_allclose(
+            reply["actions"], libero_actions(reference.step(with_depth)), atol=1e-5
+        )
+        assert reply["missing_depth"] == ["wrist"]
+
+
+def test_openpi_libero_refuses_what_it_cannot_serve(two_view_model, libero_like):
+    with pytest.raises(ValueError, match=r"--cameras must calibrate every view .*\['wrist'\]"):
+        make_adapter(
+            "openpi-libero",
+            two_view_model,
+            parse_calibration(cell(libero_like[0], ("agentview",), world=True)),
+        )
+    proprio = small_model(views=("agentview",), proprio=True)
+    with pytest.raises(ValueError, match="reads the proprioceptive state"):
+        make_adapter(
+            "openpi-libero", proprio, parse_calibration(cell(libero_like[0], ("agentview",), True))
+        )
+
+
+@pytest.fixture(scope="module")
+def one_view_model():
+    model = small_model(views=("agentview",), window=5, num_frames=3)
+    randomise_spatial_embedding(model)
+    return model
+
+
+def test_openvla_deploy_client_unmodified(one_view_model, episode):
+    model = one_view_model
+    first = episode[0]["cameras"]["agentview"]
+    height, width = first["rgb"].shape[:2]
+    calibration = parse_calibration(
+        {
+            "cameras": {
+                "agentview": {
+                    "image_size": [height, width],
+                    "K": first["K"].tolist(),
+                    "cam_to_base": first["cam_to_base"].tolist(),
+                }
+            }
+        }
+    )
+
+    def seen(observation) -> dict:  # the contract inputs the server should build
+        camera = observation["cameras"]["agentview"]
+        return {
+            "instruction": observation["instruction"],
+            "cameras": {"agentview": {**camera, "depth": np.zeros((height, width), np.float32)}},
+        }
+
+    with Served(model, make_adapter("openvla", model, calibration)) as served:
+        url = served.url + "/act"
+        # OpenVLA's deploy client: requests.post(url, json={...}) with json_numpy.patch(),
+        # i.e. a json-numpy body; the reply is the bare action array.
+        for obs in episode[:2]:
+            payload = {
+                "image": obs["cameras"]["agentview"]["rgb"],
+                "instruction": obs["instruction"],
+                "unnorm_key": "libero_spatial_no_noops",
+            }
+            reply = httpx.post(url, content=json_numpy.dumps(payload), timeout=60)
+            assert reply.status_code == 200, reply.text
+            action = json_numpy.loads(reply.text)
+            assert isinstance(action, np.ndarray) and action.shape == (7,)
+            # No session: each request is an episode of its own, as OpenVLA's server is.
+            np.testing.assert_allclose(action, FourDVLAPolicy(model).step(seen(obs)), atol=1e-5)
+        # The "encoded" form: the payload as a json-numpy string, the reply one too.
+        encoded = {"encoded": json_numpy.dumps(payload)}
+        reply = httpx.post(url, content=json.dumps(encoded), timeout=60)
+        action = json_numpy.loads(reply.json())
+        np.testing.assert_allclose(action, FourDVLAPolicy(model).step(seen(obs)), atol=1e-5)
+        # One key more than OpenVLA's, session_id, keeps a history across requests.
+        session = httpx.post(served.url + "/sessions").json()["session_id"]
+        reference = FourDVLAPolicy(model)
+        for obs in episode[:3]:
+            payload = {
+                "image": obs["cameras"]["agentview"]["rgb"],
+                "instruction": obs["instruction"],
+            }
+            body = json_numpy.dumps({**payload, "session_id": session})
+            action = json_numpy.loads(httpx.post(url, content=body, timeout=60).text)
+            np.testing.assert_allclose(action, reference.step(seen(obs)), atol=1e-5)
+        bad = httpx.post(url, content=json_numpy.dumps({**payload, "proprio": np.zeros(7)}))
+        assert bad.status_code == 400 and "proprio: not a key of OpenVLA's /act" in bad.text
+        bad = httpx.post(url, content=json.dumps({"encoded": "{}", "image": 1}))
+        assert bad.status_code == 400 and "encoded: must be the only key" in bad.text
+
+
+def test_openvla_needs_one_calibrated_view(two_view_model, one_view_model):
+    with pytest.raises(ValueError, match="OpenVLA's clients send one image"):
+        make_adapter("openvla", two_view_model)
+    with pytest.raises(ValueError, match="--cameras must calibrate 'agentview'"):
+        make_adapter("openvla", one_view_model)
