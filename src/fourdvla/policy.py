@@ -9,8 +9,12 @@ primary view is resized to the history resolution and its phi features stored wh
 and it is encoded by the frozen vision tower once, right after the step that brought it (a frame
 is never history in its own step, so the encode is off that step's critical path; the server
 sends the action first and batches these encodes over sessions). Later steps reuse them, so a
-step encodes only the new frame. ``cache_history=False`` keeps the images and re-encodes every
-kept history frame at every step (the naive way); both give the same actions.
+step encodes only the new frame. With ``history_from_current`` there is no such encode: the
+frame's history features are derived from the step's own encode of its primary view (the model
+returns them, ``predict`` stores them), so a cached step runs the vision tower on the current
+views alone; only a frame taken with ``observe`` (no step of its own) is encoded afterwards.
+``cache_history=False`` keeps the images and re-encodes every kept history frame at every step
+(the naive way); both give the same actions.
 """
 
 from __future__ import annotations
@@ -33,8 +37,13 @@ from fourdvla.sampling import history_offsets, thumbnail_phi
 @dataclass
 class _Frame:
     phi: np.ndarray
-    history: ViewInputs | None  # primary view at the history resolution (None if k = 1)
-    pending: bool = False  # cached, but its vision features are not computed yet
+    history: ViewInputs | None  # primary view as history (processor.history_view; None if k = 1)
+    cached: bool = False  # its vision features are computed once (cache_history)
+
+    @property
+    def pending(self) -> bool:
+        """Cached, but its vision features are not computed yet."""
+        return self.cached and self.history.features is None
 
 
 class FourDVLAPolicy:
@@ -114,13 +123,11 @@ class FourDVLAPolicy:
             self._queue.extend(actions[: self.execute] if actions.ndim == 2 else [actions])
         return self._queue.popleft()
 
-    def _new_frame(self, camera: dict) -> _Frame:
-        history = None
-        if self.needs.num_frames > 1:
-            history = self.processor.view(camera, self.config.history_size)
+    def _new_frame(self, camera: dict, history: ViewInputs | None) -> _Frame:
+        if history is None and self.needs.num_frames > 1:
+            history = self.processor.history_view(camera)
         phi = (self.phi or thumbnail_phi)(camera["rgb"])
-        pending = history is not None and self.cache_history
-        return _Frame(phi=phi, history=history, pending=pending)
+        return _Frame(phi=phi, history=history, cached=history is not None and self.cache_history)
 
     def pending_frames(self) -> list[_Frame]:
         return [f for f in self._frames if f.pending]
@@ -149,10 +156,16 @@ class FourDVLAPolicy:
         leaving the episode untouched, when the observation breaks the contract."""
         cfg = self.config
         obs = validate_observation(observation, cfg.views)
-        current = [self.processor.view(obs["cameras"][v], cfg.current_size) for v in cfg.views]
+        cameras = obs["cameras"]
+        own = None
+        if self.needs.num_frames > 1:  # the primary view now and as history, in one go
+            primary, own = self.processor.frame_views(cameras[cfg.views[0]])
+        else:
+            primary = self.processor.view(cameras[cfg.views[0]], cfg.current_size)
+        others = [self.processor.view(cameras[v], cfg.current_size) for v in cfg.views[1:]]
         state = proprio_state(obs, cfg)
         before = (self._frames.copy(), self._timestep, self.last_offsets)
-        self._push(obs)
+        self._push(obs, own)
         self._before_step = before
         try:
             offsets = self._select()
@@ -160,13 +173,15 @@ class FourDVLAPolicy:
             # Cached frames carry vision features; uncached ones carry pixels the model
             # re-encodes.
             history = [self._frames[j].history for j in offsets[1:]]
+            derives = cfg.history_from_current and self._frames[0].pending
             return Sample(
                 input_ids=self.processor.prompt_ids(obs["instruction"], len(history)),
-                current=current,
+                current=[primary, *others],
                 history=history,
                 history_offsets=offsets[1:],
                 timestep=self._timestep,
                 state=state,
+                own_history=self._frames[0].history if derives else None,
             )
         except Exception:
             self.discard()
@@ -179,10 +194,10 @@ class FourDVLAPolicy:
         self._push(validate_observation(observation, self.config.views))
         self._timestep += 1
 
-    def _push(self, obs: dict) -> None:
-        """Put a validated observation's frame into the window (index j = offset j); nothing
-        changes if preparing it fails."""
-        frame = self._new_frame(obs["cameras"][self.config.views[0]])
+    def _push(self, obs: dict, history: ViewInputs | None = None) -> None:
+        """Put a validated observation's frame into the window (index j = offset j), with its
+        history view if already made; nothing changes if preparing it fails."""
+        frame = self._new_frame(obs["cameras"][self.config.views[0]], history)
         encode_pending(self.model, [self])  # normally done already, right after the last step
         self._frames.appendleft(frame)
 
@@ -226,20 +241,26 @@ def check_execute(execute: int, chunk: int) -> int:
 @torch.no_grad()
 def encode_pending(model: FourDVLA, policies: list[FourDVLAPolicy]) -> None:
     """Encode the newly arrived frames of ``policies`` (any number of episodes) in one vision
-    tower pass and store their features in the frames' caches."""
+    tower pass and store their features in the frames' caches (with ``history_from_current``
+    only frames whose step did not derive them: those taken with ``observe``)."""
     frames = [f for p in policies for f in p.pending_frames()]
     if not frames:
         return
     pixels = torch.stack([f.history.pixels for f in frames]).to(model.device, model.dtype)
-    features = model.encode_images(pixels)
+    features = model.encode_history(pixels)
     for frame, feature in zip(frames, features, strict=True):
         frame.history = ViewInputs(frame.history.points, frame.history.point_mask, features=feature)
-        frame.pending = False
 
 
 @torch.no_grad()
 def predict(model: FourDVLA, samples: list[Sample]) -> list[np.ndarray]:
     """One forward pass over samples from any number of episodes (the server batches several
-    robots' steps this way). Returns each sample's (chunk, 7) float32 prediction."""
+    robots' steps this way). Returns each sample's (chunk, 7) float32 prediction. A sample's
+    ``own_history`` receives the history features the model derived from this pass."""
     inputs = model.processor.collate(samples).to(model.device, model.dtype)
-    return list(model(inputs).prediction.float().cpu().numpy())
+    output = model(inputs)
+    if output.history_features is not None:
+        for sample, features in zip(samples, output.history_features, strict=True):
+            if sample.own_history is not None:
+                sample.own_history.features, sample.own_history.pixels = features, None
+    return list(output.prediction.float().cpu().numpy())

@@ -230,10 +230,9 @@ class EpisodeDataset(torch.utils.data.Dataset):
             for v in cameras
         ]
         offsets = self.history_offsets(name, t, camera)
+        # At history_size, or with history_from_current at current_size for the model to pool.
         history = [
-            self.processor.view(
-                self.frame(name, camera, camera, t - j), needs.history_size, boxes[camera]
-            )
+            self.processor.history_view(self.frame(name, camera, camera, t - j), boxes[camera])
             for j in offsets[1:]
         ]
         steps = np.minimum(t + np.arange(needs.chunk), len(reader) - 1)

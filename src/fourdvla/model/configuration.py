@@ -156,6 +156,16 @@ class FourDVLAConfig:
         adaptive_frame_threshold / adaptive_token_threshold: Adaptive Pooling's cosine
             similarity above which a frame (its mean token) or a token (at the same grid
             position) is redundant with the last kept frame and dropped (0.99, 0.96).
+        history_from_current: a history frame's vision features come from its encode at
+            current_size, each f x f block of patches averaged to one patch of the history grid
+            (f = current_size / history_size, the same whole number on both axes), instead of a
+            second vision-tower pass at history_size; training encodes history frames at
+            current_size and pools them the same way (``processor.history_view``). False: the
+            paper's separate pass.
+        history_pool: each history frame's spatial vision tokens, its (H / 28) x (W / 28) grid
+            at history_size, are averaged over history_pool x history_pool blocks after the
+            projector (the 3D embedding is added before): 1 keeps the paper's 64 tokens at
+            224 x 224, 2 leaves 16, 4 leaves 4. For the mbs, uniform and adaptive samplers.
         spatial: add the 3D embedding of the patch points (the spatial vision tokens).
         spatial_hidden / fourier_bands: the embedding MLP's width and its number of Fourier
             frequency bands (0 = raw coordinates).
@@ -195,6 +205,8 @@ class FourDVLAConfig:
     qformer_layers: int = 2
     adaptive_frame_threshold: float = 0.99
     adaptive_token_threshold: float = 0.96
+    history_from_current: bool = False
+    history_pool: int = 1
     spatial: bool = True
     spatial_hidden: int = 256
     fourier_bands: int = 8
@@ -237,6 +249,7 @@ class FourDVLAConfig:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: {getattr(self, name)!r} is not one of {allowed}")
         self._check_history_compression()
+        self._check_history_budget()
         for name in ("chunk", "spatial_hidden", "head_hidden", "max_timestep"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
@@ -279,6 +292,53 @@ class FourDVLAConfig:
                     f"{name}: a cosine similarity in [-1, 1], got {getattr(self, name)}"
                 )
 
+    def _check_history_budget(self) -> None:
+        options = [
+            name
+            for name, used in (
+                ("history_from_current", self.history_from_current),
+                ("history_pool", self.history_pool != 1),
+            )
+            if used
+        ]
+        if self.sampler == "single" and options:
+            raise ValueError(f"{', '.join(options)}: the single sampler reads no history frame")
+        if self.history_pool < 1:
+            raise ValueError(f"history_pool: must be >= 1, got {self.history_pool}")
+        if self.history_pool > 1 and self.sampler in ("grid", "qformer"):
+            raise ValueError(
+                f"history_pool: the {self.sampler} sampler compresses each history frame itself;"
+                " history_pool is for mbs, uniform and adaptive"
+            )
+        grid = self.history_token_grid
+        if any(side % self.history_pool for side in grid):
+            raise ValueError(
+                f"history_pool: {self.history_pool} does not divide the {grid[0]}x{grid[1]} token "
+                f"grid of history_size {self.history_size}"
+            )
+        factor = self.history_downscale
+        if self.history_from_current and any(
+            c != factor * h for c, h in zip(self.current_size, self.history_size, strict=True)
+        ):
+            raise ValueError(
+                f"history_from_current: current_size {self.current_size} must be the same whole "
+                f"multiple of history_size {self.history_size} on both axes"
+            )
+
+    @property
+    def history_token_grid(self) -> tuple[int, int]:
+        """(rows, columns) of a history frame's spatial vision tokens before ``history_pool``:
+        8 x 8 at 224 x 224."""
+        step = self.patch_size * self.shuffle
+        return self.history_size[0] // step, self.history_size[1] // step
+
+    @property
+    def history_downscale(self) -> int:
+        """current_size / history_size (rounded down): with ``history_from_current``, the side
+        of the block of current-resolution patches one history patch averages (2 for 448 / 224).
+        """
+        return self.current_size[0] // self.history_size[0]
+
     @property
     def patch_size(self) -> int:
         patch = self.internvl["vision_config"].get("patch_size", 14)
@@ -298,12 +358,13 @@ class FourDVLAConfig:
         """Image placeholders one history frame takes in the prompt, its temporal token aside:
         the frame's spatial vision tokens (64 at 224 x 224; for "adaptive" the most it keeps,
         the model removes the slots of the tokens it drops), grid_size^2 + grid_queries for
-        "grid" (12), qformer_queries for "qformer" (10)."""
+        "grid" (12), qformer_queries for "qformer" (10); ``history_pool`` divides the first by
+        its square (16 at 2)."""
         if self.sampler == "grid":
             return self.grid_size**2 + self.grid_queries
         if self.sampler == "qformer":
             return self.qformer_queries
-        return self.tokens_per_image(self.history_size)
+        return self.tokens_per_image(self.history_size) // self.history_pool**2
 
     def data_needs(self) -> DataNeeds:
         """The frames, sizes and action targets a sample of this model holds."""

@@ -14,6 +14,21 @@ shuffle and the projector, so every pooled, attended or kept token still carries
 and the compressed tokens are already in the LLM's width. A frame's e^ST form an
 (H / 28) x (W / 28) grid in row-major order (the pixel shuffle keeps the image layout), 8 x 8 at
 224 x 224. The temporal code of a frame is attached after compression, as for MBS.
+
+Two options cut what a history frame costs under MBS (and uniform) sampling
+(``docs/ablations.md``), both with :func:`pool_grid`:
+
+- ``history_from_current``: a frame's history features are its current-resolution vision-tower
+  patch features averaged over f x f patches (f = 2 for 448 -> 224), instead of a second
+  vision-tower pass at the history size. The pooling acts on the patch grid, before the 3D
+  embedding, the pixel shuffle and the projector: the result has the shape of a history-size
+  encode, so the 3D embedding is added per history patch with that patch's own point and the
+  rest of the path is unchanged; it is the frozen tower's output, what the policy caches. (After
+  the pixel shuffle a token's channels hold 2 x 2 neighbouring patches, and averaging tokens
+  would mix patches two apart; after the projector the average is of a non-linear map.)
+- ``history_pool``: a frame's e^ST token grid averaged over p x p blocks (16 tokens at p = 2),
+  after the projector like Grid Pooling's content tokens, so each pooled token is the mean of
+  tokens that each carry their own 3D embedding.
 """
 
 from __future__ import annotations
@@ -21,6 +36,23 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+
+def pool_grid(x: torch.Tensor, grid: tuple[int, int], factor: int) -> torch.Tensor:
+    """Mean over factor x factor blocks of a row-major grid of vectors.
+
+    (N, h * w, D) with ``grid`` = (h, w) -> (N, (h / factor) * (w / factor), D), row-major; the
+    factor must divide h and w.
+    """
+    n, t, d = x.shape
+    h, w = grid
+    if t != h * w or h % factor or w % factor:
+        raise ValueError(f"x: {t} vectors a frame do not form a {h}x{w} grid that {factor} divides")
+    if factor == 1:
+        return x
+    image = x.transpose(1, 2).reshape(n, d, h, w)
+    # Contiguous: InternVL's pixel shuffle views its input.
+    return F.avg_pool2d(image, factor).flatten(2).transpose(1, 2).contiguous()
 
 
 class GridPooling(nn.Module):

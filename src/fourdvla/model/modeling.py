@@ -9,7 +9,9 @@ Data flow for one image (section 3.2 of the paper)::
 The LLM sees, per kept frame, an optional temporal token e^T = E_T(offset) followed by that
 frame's e^ST (section 3.3), then the instruction and a learned action query. The sampler's
 history compressor, if any (``fourdvla.model.history``: Grid Pooling, a per-frame Q-Former,
-Adaptive Pooling), acts on a history frame's e^ST, after the projector, before E_T. A
+Adaptive Pooling), acts on a history frame's e^ST, after the projector, before E_T, as does
+``history_pool``; with ``history_from_current`` a history frame's patch features are its
+current-resolution ones averaged to the history grid, not a second vision-tower pass. A
 two-layer MLP on the query's last hidden state predicts [dx, dy, dz, droll, dpitch, dyaw,
 gripper logit] for each of ``chunk`` future steps, in normalised units (section 3.4).
 
@@ -43,6 +45,7 @@ from fourdvla.model.history import (
     compact,
     filled_slots,
     history_compressor,
+    pool_grid,
     prune_blocks,
 )
 from fourdvla.model.hub import resolve_checkpoint, upload_checkpoint
@@ -118,11 +121,15 @@ class FourDVLAOutput:
     """prediction: (B, chunk, 7) normalised [translation, rotation, gripper score], the score's
     sign the gripper decision (> 0 closed; the MLP head's logit, the other heads' 2 g - 1); with
     targets given, None for the heads whose loss pass predicts nothing (autoregressive and
-    diffusion). loss / losses: the total and each term, when targets were given."""
+    diffusion). loss / losses: the total and each term, when targets were given.
+    history_features: with ``history_from_current``, (B, hh * wh, D_vision) each sample's
+    primary view as a history frame, derived from this pass's encode (``derive_history``): what
+    a streaming policy caches for the frame; None otherwise."""
 
     prediction: torch.Tensor | None
     loss: torch.Tensor | None = None
     losses: dict[str, torch.Tensor] | None = None
+    history_features: torch.Tensor | None = None
 
 
 class FourDVLA(nn.Module):
@@ -392,6 +399,29 @@ class FourDVLA(nn.Module):
                 features = features[:, 1:]  # drop CLS
         return features
 
+    def derive_history(self, features: torch.Tensor) -> torch.Tensor:
+        """``history_from_current``: (N, hc * wc, D_vision) patch features of images encoded at
+        current_size -> (N, hh * wh, D_vision) at the history grid, each f x f block of patches
+        averaged (f = ``config.history_downscale``); the block covers the pixels of one patch at
+        history_size."""
+        cfg = self.config
+        grid = (cfg.current_size[0] // cfg.patch_size, cfg.current_size[1] // cfg.patch_size)
+        return pool_grid(features, grid, cfg.history_downscale)
+
+    def encode_history(self, pixels: torch.Tensor) -> torch.Tensor:
+        """(N, hh * wh, D_vision) features of (N, 3, H, W) history frames (as
+        ``processor.history_view`` makes them): the vision tower at history_size, or with
+        ``history_from_current`` at current_size, then :meth:`derive_history`."""
+        cfg = self.config
+        if not cfg.history_from_current:
+            return self.encode_images(pixels)
+        if tuple(pixels.shape[-2:]) != cfg.current_size:
+            raise ValueError(
+                f"history pixels: {tuple(pixels.shape[-2:])}, but history_from_current encodes "
+                f"history frames at current_size {cfg.current_size} (processor.history_view)"
+            )
+        return self.derive_history(self.encode_images(pixels))
+
     def spatial_tokens(
         self, features: torch.Tensor, points: torch.Tensor, mask: torch.Tensor
     ) -> torch.Tensor:
@@ -447,8 +477,9 @@ class FourDVLA(nn.Module):
         batch, views = inputs.current_pixels.shape[:2]
         device = self.device
 
+        current_features = self.encode_images(inputs.current_pixels.flatten(0, 1).to(device))
         current = self.spatial_tokens(
-            self.encode_images(inputs.current_pixels.flatten(0, 1).to(device)),
+            current_features,
             inputs.current_points.flatten(0, 1).to(device),
             inputs.current_point_mask.flatten(0, 1).to(device),
         )
@@ -462,7 +493,7 @@ class FourDVLA(nn.Module):
             if inputs.history_features is not None:
                 features = inputs.history_features.to(device)[valid]
             elif inputs.history_pixels is not None:
-                features = self.encode_images(inputs.history_pixels.to(device)[valid])
+                features = self.encode_history(inputs.history_pixels.to(device)[valid])
             else:
                 raise ValueError("inputs: history frames without pixels or features")
             tokens = self.spatial_tokens(
@@ -470,6 +501,7 @@ class FourDVLA(nn.Module):
                 inputs.history_points.to(device)[valid],
                 inputs.history_point_mask.to(device)[valid],
             )
+            tokens = pool_grid(tokens, cfg.history_token_grid, cfg.history_pool)
             if self.history_compressor is not None:
                 tokens = self.history_compressor(tokens)
             steps = step[:, None].expand_as(valid)[valid]
@@ -503,7 +535,11 @@ class FourDVLA(nn.Module):
         if cfg.sampler == "adaptive":
             embeds, attention_mask = compact(embeds, attention_mask, keep)
 
-        return self.act_on_prompt(embeds, attention_mask, inputs)
+        output = self.act_on_prompt(embeds, attention_mask, inputs)
+        if cfg.history_from_current:
+            primary = current_features.unflatten(0, (batch, views))[:, 0]
+            output.history_features = self.derive_history(primary).detach()
+        return output
 
     def act_on_prompt(
         self, embeds: torch.Tensor, attention_mask: torch.Tensor, inputs: FourDVLAInputs

@@ -70,6 +70,9 @@ class Sample:
         actions: (chunk, 7) normalised action targets, or None at inference.
         state: (D,) float32 proprioception in the observation's units, for a model with
             ``proprio`` (None otherwise).
+        own_history: this step's primary view as a history frame (the streaming policy's cache
+            of it), for a model with ``history_from_current``: ``policy.predict`` stores in it
+            the features derived from this step's encode. None: nothing to store.
     """
 
     input_ids: torch.Tensor
@@ -79,6 +82,7 @@ class Sample:
     timestep: int = 0
     actions: torch.Tensor | None = None
     state: torch.Tensor | None = None
+    own_history: ViewInputs | None = None
 
 
 @dataclass
@@ -260,21 +264,63 @@ class FourDVLAProcessor:
         The image is first cropped to ``box`` (top, left, height, width in pixels; training's
         random crop) or, by default, to the centre box of ``config.crop_area``; K follows the crop
         and the resize, so the patch points stay in the robot base frame."""
+        rgb, depth, K = self._resized(camera, size, box)
+        points, mask = self._points(camera, depth, K, self.config.patch_size)
+        return ViewInputs(points=points, point_mask=mask, pixels=self._pixels(rgb))
+
+    def history_view(
+        self, camera: dict, box: tuple[int, int, int, int] | None = None
+    ) -> ViewInputs:
+        """One camera as a history frame: its view at ``history_size``; with
+        ``history_from_current`` its pixels at ``current_size`` (the model encodes them there and
+        averages the features to the history grid) and the points of the history grid, from the
+        same resized depth in patches of ``patch_size x history_downscale`` pixels, each the area
+        of one patch at ``history_size``."""
+        cfg = self.config
+        if not cfg.history_from_current:
+            return self.view(camera, cfg.history_size, box)
+        rgb, depth, K = self._resized(camera, cfg.current_size, box)
+        points, mask = self._points(camera, depth, K, cfg.patch_size * cfg.history_downscale)
+        return ViewInputs(points=points, point_mask=mask, pixels=self._pixels(rgb))
+
+    def frame_views(
+        self, camera: dict, box: tuple[int, int, int, int] | None = None
+    ) -> tuple[ViewInputs, ViewInputs]:
+        """One camera now and as history: (``view`` at ``current_size``, ``history_view``).
+        With ``history_from_current`` both come from one crop and resize and share the pixels."""
+        cfg = self.config
+        if not cfg.history_from_current:
+            return self.view(camera, cfg.current_size, box), self.history_view(camera, box)
+        rgb, depth, K = self._resized(camera, cfg.current_size, box)
+        pixels = self._pixels(rgb)
+        views = []
+        for patch in (cfg.patch_size, cfg.patch_size * cfg.history_downscale):
+            points, mask = self._points(camera, depth, K, patch)
+            views.append(ViewInputs(points=points, point_mask=mask, pixels=pixels))
+        return views[0], views[1]
+
+    def _resized(self, camera: dict, size: tuple[int, int], box) -> tuple:
+        """(rgb, depth, K) of ``camera`` cropped to ``box`` (default: the centre box of
+        ``config.crop_area``) and resized to ``size``."""
         rgb, depth, K = camera["rgb"], camera["depth"], camera["K"]
         box = box or crop_box(*rgb.shape[:2], self.config.crop_area)
         if box != (0, 0, *rgb.shape[:2]):
             rgb, depth, K = crop_rgbd(rgb, depth, K, *box)
-        rgb, depth, K = resize_rgbd(rgb, depth, K, size)
+        return resize_rgbd(rgb, depth, K, size)
+
+    def _points(self, camera: dict, depth, K, patch: int) -> tuple[torch.Tensor, torch.Tensor]:
         points, mask = patch_points(
             torch.from_numpy(np.ascontiguousarray(depth)),
             torch.as_tensor(K),
             torch.as_tensor(camera["cam_to_base"]),
-            self.config.patch_size,
+            patch,
             self.config.min_valid_fraction,
         )
+        return points.float(), mask
+
+    def _pixels(self, rgb) -> torch.Tensor:
         pixels = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0
-        pixels = (pixels - self._mean) / self._std
-        return ViewInputs(points=points.float(), point_mask=mask, pixels=pixels)
+        return (pixels - self._mean) / self._std
 
     def prompt_ids(self, instruction: str, num_history: int) -> torch.Tensor:
         """Token ids of the prompt for the configured current views and ``num_history`` frames."""
