@@ -23,10 +23,7 @@ the 1B architecture).
 
 from __future__ import annotations
 
-import json
-import logging
 import math
-import tempfile
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,10 +31,9 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
 from transformers import AutoModel, InternVLConfig
 
-from fourdvla.model.card import CARD_FILE, model_card
+from fourdvla.model import pretrained
 from fourdvla.model.configuration import FourDVLAConfig
 from fourdvla.model.heads import ActionPrefix, build_action_head
 from fourdvla.model.history import (
@@ -48,16 +44,10 @@ from fourdvla.model.history import (
     pool_grid,
     prune_blocks,
 )
-from fourdvla.model.hub import resolve_checkpoint, upload_checkpoint
 from fourdvla.model.processor import FourDVLAInputs, FourDVLAProcessor
 from fourdvla.model.proprio import ProprioEmbedding
 from fourdvla.model.tokenizer import build_offline_tokenizer
 from fourdvla.normalize import ActionNormalizer
-
-CONFIG_FILE = "config.json"
-WEIGHTS_FILE = "model.safetensors"
-
-log = logging.getLogger(__name__)
 
 
 class SpatialEmbedding(nn.Module):
@@ -222,87 +212,25 @@ class FourDVLA(nn.Module):
         tokenizer: a local folder or a Hub repository id such as
         ``"OpenGVLab/InternVL2_5-1B-MPO-hf"``, resolved through huggingface_hub's cache
         (``revision``, ``cache_dir``, ``token``, ``HF_HUB_OFFLINE``; ``hub.resolve_checkpoint``).
-        The new 4D parts are freshly initialised."""
-        from transformers import AutoTokenizer, InternVLForConditionalGeneration
-
-        folder = resolve_checkpoint(path, revision=revision, cache_dir=cache_dir, token=token)
-        if not (folder / CONFIG_FILE).exists():
-            raise ValueError(f"path: {path} has no {CONFIG_FILE}; expected an InternVL checkpoint")
-        full = InternVLForConditionalGeneration.from_pretrained(folder, dtype=dtype)
-        vlm = full.model
-        del full
-        # The repository id names the backbone on the Hub (the card's base_model); a local
-        # folder is named by its absolute path, which no repository id can be mistaken for.
-        from_hub = folder != Path(path).expanduser()
-        backbone = str(path) if from_hub else str(folder.resolve())
-        config = FourDVLAConfig(internvl=vlm.config.to_dict(), backbone=backbone, **overrides)
-        tokenizer = AutoTokenizer.from_pretrained(folder)
-        return cls(config, vlm, FourDVLAProcessor(config, tokenizer, normalizer))
+        The new 4D parts are freshly initialised; ``overrides`` are FourDVLAConfig fields."""
+        hub = {"revision": revision, "cache_dir": cache_dir, "token": token}
+        return pretrained.from_internvl(cls, path, dtype, normalizer, **hub, **overrides)
 
     def save_pretrained(self, directory: str | Path, **card_facts) -> None:
         """Write config.json, model.safetensors, the tokenizer, action_stats.json and the model
-        card README.md. ``card_facts`` are what the card states that the checkpoint does not
-        record (``card.model_card``'s keywords: ``repo_id``, ``license``, ``action_units``,
-        ``action_rotation``)."""
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        config = self.config.to_dict()
-        config["internvl"] = self.vlm.config.to_dict()
-        (directory / CONFIG_FILE).write_text(json.dumps(config, indent=2))
-        state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
-        save_file(state, directory / WEIGHTS_FILE, metadata={"format": "pt"})
-        self.processor.save_pretrained(directory)
-        card = model_card(
-            FourDVLAConfig.from_dict(config),
-            self.processor.normalizer,
-            self._parameter_counts(),
-            **card_facts,
-        )
-        card.save(directory / CARD_FILE)
+        card README.md (``fourdvla.model.pretrained``). ``card_facts`` are what the card states
+        that the checkpoint does not record (``card.model_card``'s keywords: ``repo_id``,
+        ``license``, ``action_units``, ``action_rotation``)."""
+        pretrained.save_pretrained(self, directory, **card_facts)
 
-    def _parameter_counts(self) -> dict[str, int]:
-        """Parameters of the whole model and of its parts, for the model card."""
-        parts = {
-            "total": self,
-            "vision tower": self.vlm.vision_tower,
-            "language model": self.vlm.language_model,
-        }
-        counts = {name: sum(p.numel() for p in part.parameters()) for name, part in parts.items()}
-        counts["4D parts, projector and head"] = (
-            counts["total"] - counts["vision tower"] - counts["language model"]
-        )
-        return counts
-
-    def push_to_hub(
-        self,
-        repo_id: str,
-        *,
-        commit_message: str = "Upload FourDVLA checkpoint",
-        private: bool | None = None,
-        token: str | bool | None = None,
-        branch: str | None = None,
-        create_pr: bool = False,
-        endpoint: str | None = None,
-        **card_facts,
-    ):
+    def push_to_hub(self, repo_id: str, **options):
         """Upload the :meth:`save_pretrained` folder, its card naming ``repo_id``, as one commit
-        to Hub model repository ``repo_id`` (created if missing; ``private`` applies to a new
-        one). ``branch`` (created if missing) or ``create_pr`` instead of main; ``token``
-        defaults to the saved login, ``endpoint`` to ``HF_ENDPOINT``. ``card_facts``: as for
-        :meth:`save_pretrained`. Returns huggingface_hub's CommitInfo (``oid``,
+        to Hub model repository ``repo_id`` (created if missing). ``options``: commit_message,
+        private (for a new repository), token (default: the saved login), branch (created if
+        missing) or create_pr instead of main, endpoint (default ``HF_ENDPOINT``), and the
+        card facts of :meth:`save_pretrained`. Returns huggingface_hub's CommitInfo (``oid``,
         ``commit_url``, ``pr_url``)."""
-        with tempfile.TemporaryDirectory() as folder:
-            self.save_pretrained(folder, repo_id=repo_id, **card_facts)
-            return upload_checkpoint(
-                folder,
-                repo_id,
-                commit_message=commit_message,
-                private=private,
-                token=token,
-                branch=branch,
-                create_pr=create_pr,
-                endpoint=endpoint,
-            )
+        return pretrained.push_to_hub(self, repo_id, **options)
 
     @classmethod
     def from_pretrained(
@@ -327,44 +255,8 @@ class FourDVLA(nn.Module):
         head's ``chunk``, the temporal table's ``window``, a spatial embedding switched on) is
         freshly initialised and logged; everything else keeps the checkpoint's weights.
         """
-        from transformers.initialization import no_init_weights
-
-        directory = resolve_checkpoint(
-            directory, revision=revision, cache_dir=cache_dir, token=token
-        )
-        missing = [f for f in (CONFIG_FILE, WEIGHTS_FILE) if not (directory / f).exists()]
-        if missing:
-            raise ValueError(f"checkpoint: {directory} is missing {', '.join(missing)}")
-        if "internvl" in overrides:
-            raise ValueError("overrides: the backbone (internvl) comes from the checkpoint")
-        config = FourDVLAConfig.load(directory / CONFIG_FILE).replace(**overrides)
-        state = load_file(directory / WEIGHTS_FILE)
-        dtype = dtype or state["action_query"].dtype
-        processor = FourDVLAProcessor.from_pretrained(directory, config)
-        with no_init_weights():  # every backbone weight is overwritten below
-            vlm = AutoModel.from_config(InternVLConfig(**config.internvl), dtype=dtype)
-        # Outside no_init_weights: a 4D part the checkpoint cannot fill keeps a proper init.
-        model = cls(config, vlm, processor)
-        own = model.state_dict()
-        reinit = sorted(k for k in own if k not in state or state[k].shape != own[k].shape)
-        dropped = sorted(k for k in state if k not in own)
-        changed = [k for k in (*reinit, *dropped) if k.startswith("vlm.")]
-        if changed or ((reinit or dropped) and not overrides):
-            raise ValueError(
-                f"checkpoint: weights do not match the config (missing or resized {reinit[:5]},"
-                f" unexpected {dropped[:5]})"
-            )
-        if reinit or dropped:
-            log.warning(
-                "from_pretrained %s: re-initialised %s and dropped %s for the new config",
-                directory,
-                reinit or "nothing",
-                dropped or "nothing",
-            )
-        # Copies (and casts) into the parameters; buffers that transformers keeps in float32,
-        # such as the rotary frequencies, stay as they were built.
-        model.load_state_dict({k: v for k, v in state.items() if k not in reinit}, strict=False)
-        return model.to(device=device)
+        hub = {"revision": revision, "cache_dir": cache_dir, "token": token}
+        return pretrained.from_pretrained(cls, directory, dtype, device, **hub, **overrides)
 
     # ----------------------------------------------------------------------------------- forward
 
