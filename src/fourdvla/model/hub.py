@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from huggingface_hub import HfApi, constants, snapshot_download
+from huggingface_hub import CommitInfo, HfApi, constants, snapshot_download
 from huggingface_hub.errors import (
     HFValidationError,
     IncompleteSnapshotError,
@@ -97,7 +97,7 @@ def upload_checkpoint(
     branch: str | None = None,
     create_pr: bool = False,
     endpoint: str | None = None,
-):
+) -> CommitInfo:
     """Upload a checkpoint folder as one commit of model repository ``repo_id`` (created if
     missing; ``branch`` created from main if missing). Returns huggingface_hub's CommitInfo
     (``oid``, ``commit_url``, ``pr_url``). ``endpoint`` defaults to ``HF_ENDPOINT``, the Hub."""
