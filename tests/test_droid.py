@@ -323,7 +323,7 @@ def test_two_processes_train_on_their_own_shards(release, tmp_path):
         root / "raw", out, CONFIG, root / "calibration", episodes_per_shard=1, progress=False
     )
     args = ["train", "--recipe", "demo-cpu", "--data", str(out), "--out", str(tmp_path / "run")]
-    args += ["--set", "batch_size=2", "num_workers=0", "max_steps=3", "model.views=exterior_1"]
+    args += ["--batch-size=2", "--num-workers=0", "--max-steps=3", "--model.views=exterior_1"]
     result = subprocess.run(
         cli(*args, torchrun=True),
         capture_output=True,

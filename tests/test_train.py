@@ -86,9 +86,9 @@ def test_overrides():
     assert recipe.max_steps == 7 and recipe.augment is False and recipe.learning_rate == 3e-4
     assert recipe.model["views"] == ("agentview", "robot0_eye_in_hand")
     assert recipe.model["current_size"] == (224, 224) and recipe.model["spatial"] is False
-    with pytest.raises(ValueError, match="no field 'max_step'"):
+    with pytest.raises(ValueError, match="Unrecognized options: --max_step=3"):
         recipe.override(["max_step=3"])
-    with pytest.raises(ValueError, match="FourDVLAConfig has no field 'spacial'"):
+    with pytest.raises(ValueError, match=r"Unrecognized options: --model\.spacial=true"):
         recipe.override(["model.spacial=true"])
     with pytest.raises(ValueError, match="not key=value"):
         recipe.override(["max_steps"])
@@ -115,9 +115,8 @@ def test_two_processes_match_one(store, tmp_path):
         "demo-cpu",
         "--data",
         str(store.root),
-        "--set",
-        *FAST,
-        "max_steps=3",
+        *(f"--{assignment}" for assignment in FAST),
+        "--max_steps=3",
     ]
     subprocess.run(cli(*common, "--out", str(tmp_path / "one")), check=True, capture_output=True)
     result = subprocess.run(
@@ -140,9 +139,8 @@ def test_a_killed_run_resumes_exactly(store, tmp_path):
         "demo-cpu",
         "--data",
         str(store.root),
-        "--set",
-        *FAST,
-        "max_steps=30",
+        *(f"--{assignment}" for assignment in FAST),
+        "--max_steps=30",
     ]
     killed = tmp_path / "killed"
     proc = subprocess.Popen(

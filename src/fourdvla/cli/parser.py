@@ -171,20 +171,18 @@ def _add_preprocessing(parser: argparse.ArgumentParser) -> None:
 
 
 def add_train(commands) -> None:
+    # tyro reads train's options in the handler (it knows the recipe's fields, which this parser
+    # must not import): argparse hands over every word. prefix_chars="+" makes none of them an
+    # argparse option, -h and --help included, so they all land in argv as given.
     tr = _command(
-        commands, "train", "train:train_command", help="train a 4D-VLA recipe on an episode store"
+        commands,
+        "train",
+        "train:train_command",
+        help="train a 4D-VLA recipe on an episode store (fourdvla train --help: every field)",
+        add_help=False,
+        prefix_chars="+",
     )
-    tr.add_argument("--recipe", required=True, help="droid-pretrain, libero-finetune or demo-cpu")
-    tr.add_argument("--data", required=True, help="episode store")
-    tr.add_argument("--out", required=True, help="run folder (checkpoints, logs, final model)")
-    tr.add_argument(
-        "--set",
-        nargs="*",
-        metavar="KEY=VALUE",
-        help="override recipe fields, or model.<field> for the model config",
-    )
-    tr.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
-    tr.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
+    tr.add_argument("argv", nargs=argparse.REMAINDER, help="--recipe NAME and the recipe's fields")
 
 
 def add_eval(commands) -> None:
@@ -194,7 +192,13 @@ def add_eval(commands) -> None:
     ev.add_argument("benchmark", choices=["libero", "mvbench"])
     ev.add_argument(
         "checkpoint",
-        help="a from_pretrained folder (a run's model/ or checkpoint) or a Hub repository id",
+        nargs="?",
+        help="a from_pretrained folder or a Hub repository id (or --server)",
+    )
+    ev.add_argument(
+        "--server",
+        help="ws://host:port of a fourdvla serve running the model, instead of a checkpoint: "
+        "the simulator runs here",
     )
     ev.add_argument("--out", required=True, help="results folder (resumes if it has results)")
     ev.add_argument("--suite", default="libero_spatial")

@@ -10,7 +10,7 @@ Output folder::
                              accelerate's optimizer, scheduler and RNG state, trainer_state.json
       checkpoints/latest     the name of the newest complete checkpoint
       model/                 the final model (from_pretrained folder)
-      tensorboard/           TensorBoard logs (wandb instead or as well, when asked)
+      tensorboard/<project>/ TensorBoard logs (wandb as well, when asked)
 
 Checkpoints and the final ``model/`` are written to a temporary folder, synced and renamed into
 place (``fourdvla.durable``), and ``latest`` is replaced the same way after that, so neither a
@@ -40,7 +40,7 @@ from fourdvla.data.store import EpisodeStore
 from fourdvla.durable import fsync_dir, replace_dir, write_atomic
 from fourdvla.model import FourDVLA
 from fourdvla.model.hub import resolve_checkpoint
-from fourdvla.train.recipes import Recipe
+from fourdvla.train.recipes import Recipe, recipe_changes
 
 CHECKPOINTS = "checkpoints"
 LATEST = "latest"
@@ -96,18 +96,19 @@ def check_dataset(dataset: EpisodeDataset, model: FourDVLA) -> None:
         )
 
 
-def check_recipe(out: str | Path, recipe: Recipe) -> None:
+def check_recipe(out: str | Path, recipe: Recipe, allow_changed: bool = False) -> None:
     """Refuse a run folder trained (or being trained) with another recipe: resuming it would mix
-    two recipes in one model."""
+    two recipes in one model. ``allow_changed`` goes on with the new recipe, naming the changes."""
     path = Path(out) / "recipe.json"
     if not path.exists():
         return
-    stored = json.loads(path.read_text())
-    wanted = json.loads(json.dumps(recipe.to_dict()))  # tuples as JSON lists, like the file
-    differ = [f"{k} {stored.get(k)!r} (now {v!r})" for k, v in wanted.items() if stored.get(k) != v]
-    if differ:
+    changes = recipe_changes(json.loads(path.read_text()), recipe)
+    if changes and allow_changed:
+        log.warning("out: %s goes on with a changed recipe: %s", out, ", ".join(changes))
+    elif changes:
         raise ValueError(
-            f"out: {out} was trained with another recipe: {', '.join(differ)}; use another --out"
+            f"out: {out} was trained with another recipe: {', '.join(changes)}; use another "
+            "--out, or --resume --allow-changed-config to go on with the new recipe"
         )
 
 
@@ -131,7 +132,10 @@ def _accelerator(recipe: Recipe, out: Path, wandb: bool):
         mixed_precision=recipe.precision,
         gradient_accumulation_steps=recipe.grad_accumulation,
         log_with=["tensorboard"] + (["wandb"] if wandb else []),
-        project_config=ProjectConfiguration(project_dir=str(out), logging_dir=str(out)),
+        # TensorBoard writes to tensorboard/<project>: the project is also wandb's.
+        project_config=ProjectConfiguration(
+            project_dir=str(out), logging_dir=str(out / "tensorboard")
+        ),
         # The DataLoader's batch is the global micro-batch, split over the processes, so one and
         # several processes see the same samples at every step.
         dataloader_config=DataLoaderConfiguration(split_batches=True, use_seedable_sampler=True),
@@ -392,8 +396,18 @@ def train(
     resume: bool = False,
     wandb: bool = False,
     progress: bool = True,
+    allow_changed_config: bool = False,
+    wandb_project: str = "fourdvla",
+    wandb_entity: str | None = None,
+    wandb_run_name: str | None = None,
 ) -> dict:
-    """Train ``recipe`` on the episode store ``data``, writing to ``out``. Returns a summary."""
+    """Train ``recipe`` on the episode store ``data``, writing to ``out``. Returns a summary.
+
+    ``allow_changed_config``: resume a run whose recipe.json differs from ``recipe``.
+    ``wandb_project`` names the tracker project (wandb's, and TensorBoard's folder under
+    ``tensorboard/``); ``wandb_entity`` and ``wandb_run_name`` (default: the folder's name) name
+    wandb's team and run.
+    """
     from accelerate.utils import set_seed
     from tqdm import tqdm
 
@@ -402,7 +416,7 @@ def train(
     if resume and resume_from is None:
         raise ValueError(f"resume: {out} has no complete checkpoint")
     if resume:
-        check_recipe(out, recipe)
+        check_recipe(out, recipe, allow_changed=allow_changed_config)
     accelerator = _accelerator(recipe, out, wandb)
     set_seed(recipe.seed)
     if not torch.cuda.is_available():
@@ -417,9 +431,12 @@ def train(
         out.mkdir(parents=True, exist_ok=True)
         (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2))
     accelerator.init_trackers(
-        "tensorboard",
+        wandb_project,
         config={
             k: v for k, v in recipe.to_dict().items() if isinstance(v, (int, float, str, bool))
+        },
+        init_kwargs={
+            "wandb": {"entity": wandb_entity, "name": wandb_run_name or out.name, "dir": str(out)}
         },
     )
     metrics = run.open_metrics()
