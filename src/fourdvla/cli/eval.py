@@ -31,10 +31,12 @@ def eval_command(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> dict:
+    if bool(args.checkpoint) == bool(args.server):
+        raise ValueError("checkpoint: give a checkpoint or --server ws://host:port, one of them")
     # A Hub repository id becomes its cached snapshot here, once: the workers load that folder
     # and the settings hash its weights.
     settings = EvalSettings(
-        resolve_checkpoint(args.checkpoint),
+        resolve_checkpoint(args.checkpoint) if args.checkpoint else "",
         args.out,
         height=args.size,
         width=args.size,
@@ -42,6 +44,7 @@ def _evaluate(args: argparse.Namespace) -> dict:
         max_steps=args.max_steps,
         execute=args.execute,
         antialias=not args.no_antialias,
+        server=args.server or "",
     )
     common = {
         "init_states": parse_indices(args.init_states),

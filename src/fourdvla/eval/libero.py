@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+from fourdvla.eval.remote import ServedModel, served_model
 from fourdvla.eval.report import (
     azimuth_table,
     mean_success,
@@ -41,9 +42,10 @@ def evaluate_libero(
     workers: int = 1,
     progress: bool = True,
 ) -> dict:
-    """Evaluate ``settings.checkpoint`` on LIBERO (every task of ``suite`` unless ``tasks``)
-    into ``settings.out``; writes eval_info.json and returns it."""
-    config = _checkpoint_config(settings.checkpoint)
+    """Evaluate ``settings.checkpoint`` (or the model of ``settings.server``) on LIBERO (every
+    task of ``suite`` unless ``tasks``) into ``settings.out``; writes eval_info.json and
+    returns it."""
+    config = _model_config(settings)
     tasks = list(range(len(suite_tasks(suite)))) if tasks is None else list(tasks)
     camera_map = tuple((v, v) for v in config.views)
     jobs = [EvalJob(suite, t, i, s, camera_map) for s in seeds for t in tasks for i in init_states]
@@ -63,7 +65,7 @@ def evaluate_mvbench(
     primary view is fed the rig view ``mv_<azimuth>`` (other views, e.g. the wrist, stay as
     they are). Results are grouped by view; writes the paper's table (``mvbench_table.txt``) and
     a polar plot."""
-    config = _checkpoint_config(settings.checkpoint)
+    config = _model_config(settings)
     suite = "libero_spatial"
     tasks = list(range(len(suite_tasks(suite)))) if tasks is None else list(tasks)
     azimuths = list(azimuths) if azimuths is not None else [*TRAIN_AZIMUTHS, *TEST_AZIMUTHS]
@@ -88,15 +90,18 @@ def evaluate_mvbench(
     return info
 
 
-def _checkpoint_config(checkpoint) -> FourDVLAConfig:
-    path = Path(checkpoint)
+def _model_config(settings: EvalSettings) -> FourDVLAConfig | ServedModel:
+    """The evaluated model's views and chunk: the checkpoint's config, or the server's word."""
+    if settings.server:
+        return served_model(settings.server)
+    path = Path(settings.checkpoint)
     missing = [f for f in ("config.json", "model.safetensors") if not (path / f).exists()]
     if missing:
         raise ValueError(f"checkpoint: {path} is missing {', '.join(missing)}")
     return FourDVLAConfig.load(path / "config.json")
 
 
-def _run(jobs, settings: EvalSettings, config: FourDVLAConfig, workers: int, progress: bool):
+def _run(jobs, settings: EvalSettings, config, workers: int, progress: bool):
     """Run the jobs and write eval_info.json; an ``execute`` the model cannot do is refused
     before any worker starts."""
     check_execute(settings.execute, config.chunk)

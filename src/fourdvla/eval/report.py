@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from fourdvla.eval.rollout import EvalJob
-from fourdvla.eval.runner import EvalSettings, checkpoint_hash
+from fourdvla.eval.runner import EvalSettings, model_identity
 from fourdvla.sim.cameras import TEST_AZIMUTHS, TRAIN_AZIMUTHS, view_name
 from fourdvla.sim.env import MAX_STEPS, WAIT_STEPS, renderer
 
@@ -143,8 +143,8 @@ def protocol(settings: EvalSettings, jobs: Sequence[EvalJob]) -> dict:
         "resolution": [settings.height, settings.width],
         "antialias": settings.antialias,
         "chunk_execution": f"first {settings.execute} action(s) of each prediction, then re-plan",
-        "checkpoint": str(settings.checkpoint),
-        "checkpoint_sha256": checkpoint_hash(settings.checkpoint),
+        **model_identity(settings),
+        **({"server": settings.server} if settings.server else {}),
         "packages": package_versions(),
         **settings.extra,
     }

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from fourdvla.eval.remote import RemotePolicy, served_model
 from fourdvla.eval.rollout import EvalJob, crashed_record, run_episode
 from fourdvla.jobs import Resources, row, run
 from fourdvla.model import FourDVLA
@@ -48,6 +49,8 @@ class EvalSettings:
         antialias: the render mode (``LiberoEnv``); evaluate as the training data was rendered.
         videos_per_task: rollout videos kept per task; device: where the model runs.
         extra: facts added to the report's protocol.
+        server: a policy server's ws:// URI that runs the model instead of ``checkpoint``
+            (``fourdvla.eval.remote``; the server names its checkpoint in the report).
     """
 
     checkpoint: str
@@ -61,6 +64,7 @@ class EvalSettings:
     videos_per_task: int = 1
     device: str = "cpu"
     extra: dict = field(default_factory=dict)
+    server: str = ""
 
     def __post_init__(self):  # paths as strings: they go into JSON reports
         object.__setattr__(self, "checkpoint", str(self.checkpoint))
@@ -83,10 +87,21 @@ def _file_hash(path: str, size: int, mtime_ns: int) -> str:
     return digest.hexdigest()
 
 
+def model_identity(settings: EvalSettings) -> dict:
+    """What is evaluated: the checkpoint and its weights' sha256 (a server's, as it says)."""
+    if settings.server:
+        served = served_model(settings.server)
+        return {"checkpoint": served.checkpoint, "checkpoint_sha256": served.checkpoint_sha256}
+    return {
+        "checkpoint": settings.checkpoint,
+        "checkpoint_sha256": checkpoint_hash(settings.checkpoint),
+    }
+
+
 def settings_fingerprint(settings: EvalSettings) -> dict:
     """What an episode's result depends on besides its job key."""
     return {
-        "checkpoint_sha256": checkpoint_hash(settings.checkpoint),
+        "checkpoint_sha256": model_identity(settings)["checkpoint_sha256"],
         "height": settings.height,
         "width": settings.width,
         "max_steps": settings.max_steps,
@@ -125,7 +140,9 @@ def _check_settings(out: Path, fingerprint: dict, has_episodes: bool) -> None:
     os.replace(partial_file, path)  # atomic: a crash never leaves a half-written fingerprint
 
 
-def _load_policy(settings: EvalSettings) -> FourDVLAPolicy:
+def _load_policy(settings: EvalSettings) -> FourDVLAPolicy | RemotePolicy:
+    if settings.server:
+        return RemotePolicy(settings.server, execute=settings.execute)
     torch.set_num_threads(1)  # the workers share the cores
     model = FourDVLA.from_pretrained(settings.checkpoint, device=settings.device)
     return FourDVLAPolicy(model, execute=settings.execute)
@@ -135,7 +152,8 @@ def _evaluate(item: tuple[EvalJob, str | None], resources: Resources, settings: 
     """One episode in a worker. The row: ``written`` with its ``record``, a crashed episode's
     too; the job fails (it did not run) only when the checkpoint cannot be loaded."""
     job, video = item
-    policy = resources.get("policy", settings.checkpoint, lambda: _load_policy(settings))
+    source = settings.server or settings.checkpoint
+    policy = resources.get("policy", source, lambda: _load_policy(settings))
     try:
         env = resources.get(
             "env",

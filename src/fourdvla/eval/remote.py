@@ -1,0 +1,80 @@
+"""Evaluation with the model in a policy server (``fourdvla eval libero --server ws://host:port``):
+the simulator runs here, the model in ``fourdvla serve`` elsewhere (a GPU box).
+
+``RemotePolicy`` is ``FourDVLAPolicy.act`` over the websocket: a prediction every ``execute``
+steps, and in between each frame joins the server's history (``observe``), so the server's
+session sees the frames and predicts the actions the in-process policy would. Each evaluation
+worker holds one connection, one episode at a time (reset at each episode's start). What the
+server runs comes from its metadata: its views, its chunk, and its checkpoint and weights' hash
+for ``eval_info.json`` (a server that does not name its weights is refused: a report must say
+what it evaluated).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from fourdvla.client import PolicyClient
+from fourdvla.policy import check_execute
+
+
+@dataclass(frozen=True)
+class ServedModel:
+    """What a policy server says it runs."""
+
+    views: tuple[str, ...]
+    chunk: int
+    checkpoint: str
+    checkpoint_sha256: str
+
+
+@functools.cache  # one look per process: the report and the settings both ask
+def served_model(uri: str) -> ServedModel:
+    """The model behind the server at ``uri``, from its metadata; ValueError for a server this
+    evaluation cannot use."""
+    with PolicyClient(uri, port=None, retries=3, timeout=60) as client:
+        meta = client.metadata
+    if meta.get("server") != "fourdvla" or meta.get("adapter", "native") != "native":
+        raise ValueError(
+            f"server: {uri} is not a fourdvla server on its native protocol "
+            f"(server {meta.get('server')!r}, adapter {meta.get('adapter')!r})"
+        )
+    if not meta.get("checkpoint_sha256"):
+        raise ValueError(f"server: {uri} does not name its checkpoint's weights (sha256)")
+    shape = meta["action_shape"]
+    return ServedModel(
+        tuple(meta["views"]),
+        shape[0] if len(shape) == 2 else 1,
+        meta["checkpoint"],
+        meta["checkpoint_sha256"],
+    )
+
+
+class RemotePolicy:
+    """``FourDVLAPolicy``'s ``reset`` and ``act`` with the model in a server."""
+
+    def __init__(self, uri: str, execute: int = 1, timeout: float | None = 120.0):
+        self.client = PolicyClient(uri, port=None, timeout=timeout)
+        self.execute = check_execute(execute, served_model(uri).chunk)
+        self._queue: deque[np.ndarray] = deque()
+
+    def reset(self) -> None:
+        self.client.reset()
+        self._queue.clear()
+
+    def act(self, observation: dict) -> np.ndarray:
+        """One observation -> the (7,) action to execute now (chunks as ``FourDVLAPolicy.act``
+        executes them: the frames in between only join the history)."""
+        if self._queue:
+            self.client.observe(observation)
+        else:
+            actions = np.asarray(self.client.infer(observation)["actions"])
+            self._queue.extend(actions[: self.execute] if actions.ndim == 2 else [actions])
+        return self._queue.popleft()
+
+    def close(self) -> None:
+        self.client.close()

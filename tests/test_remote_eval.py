@@ -1,0 +1,122 @@
+"""Remote evaluation: the simulator here, the model in ``fourdvla serve``; the same actions as
+the in-process policy, step for step, and the same eval_info.json."""
+
+import json
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero.libero", reason="needs the sim extra")
+
+import uvicorn
+from helpers import randomise_spatial_embedding, small_model
+
+from fourdvla.cli import main
+from fourdvla.eval.remote import RemotePolicy
+from fourdvla.eval.rollout import EvalJob, run_episode
+from fourdvla.eval.runner import checkpoint_hash
+from fourdvla.policy import FourDVLAPolicy
+from fourdvla.serve.config import ServeConfig
+from fourdvla.serve.server import create_app
+from fourdvla.serve.transport import uvicorn_config
+from fourdvla.sim.env import LiberoEnv
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Served:
+    """``fourdvla serve``'s application for ``model`` (naming ``checkpoint``), in a thread."""
+
+    def __init__(self, model, checkpoint):
+        self.config = ServeConfig(port=free_port())
+        about = {"checkpoint": str(checkpoint), "checkpoint_sha256": checkpoint_hash(checkpoint)}
+        self.app = create_app(model, self.config, about=about)
+        self.server = uvicorn.Server(uvicorn_config(self.app, self.config, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        deadline = time.time() + 30
+        while not self.server.started:
+            assert time.time() < deadline
+            time.sleep(0.02)
+        self.uri = f"ws://127.0.0.1:{self.config.port}"
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.server.should_exit = True
+        self.thread.join(timeout=20)
+
+
+class Logged:
+    """A policy that keeps the actions it returns."""
+
+    def __init__(self, policy):
+        self.policy, self.actions = policy, []
+
+    def reset(self):
+        self.policy.reset()
+
+    def act(self, observation):
+        self.actions.append(self.policy.act(observation))
+        return self.actions[-1]
+
+
+@pytest.fixture(scope="module")
+def chunked(tmp_path_factory):
+    """A model predicting chunks of 3, so executing them exercises ``observe`` too."""
+    path = tmp_path_factory.mktemp("ckpt") / "model"
+    model = small_model(views=("agentview",), chunk=3)
+    randomise_spatial_embedding(model)
+    model.save_pretrained(path)
+    return model, path
+
+
+def test_in_process_and_through_the_server_act_alike(chunked):
+    model, checkpoint = chunked
+    env = LiberoEnv("libero_spatial", 0, ("agentview",), height=64, width=64, hard_reset=False)
+    job = EvalJob("libero_spatial", 0, 0, 0, (("agentview", "agentview"),))
+    try:
+        with Served(model, checkpoint) as served:
+            # Chunks of 3 executed whole: a prediction, two frames observed, a prediction...
+            local = Logged(FourDVLAPolicy(model, execute=3))
+            remote = Logged(RemotePolicy(served.uri, execute=3))
+            here = run_episode(env, local, job, max_steps=6)
+            there = run_episode(env, remote, job, max_steps=6)
+            remote.policy.close()
+        assert here["steps"] == there["steps"] == 6
+        np.testing.assert_allclose(np.stack(remote.actions), np.stack(local.actions), atol=1e-5)
+    finally:
+        env.close()
+
+
+@pytest.mark.slow  # two evaluations, each in a worker process with its simulator: ~50 s
+def test_eval_libero_through_a_server_writes_the_same_report(chunked, tmp_path, capsys):
+    model, checkpoint = chunked
+    common = ["--tasks", "0", "--init-states", "0", "--seeds", "0", "--size", "48"]
+    common += ["--max-steps", "3", "--soft-reset", "--workers", "1", "--execute", "3"]
+    assert main(["eval", "libero", str(checkpoint), "--out", str(tmp_path / "local"), *common]) == 0
+    with Served(model, checkpoint) as served:
+        argv = ["eval", "libero", "--server", served.uri, "--out", str(tmp_path / "remote")]
+        assert main([*argv, *common]) == 0
+    local = json.loads((tmp_path / "local" / "eval_info.json").read_text())
+    remote = json.loads((tmp_path / "remote" / "eval_info.json").read_text())
+    assert remote["protocol"]["server"] == served.uri
+    assert remote["protocol"]["checkpoint_sha256"] == local["protocol"]["checkpoint_sha256"]
+    for key in ("suites", "tasks", "init_states", "seeds", "max_steps", "chunk_execution"):
+        assert remote["protocol"][key] == local["protocol"][key]
+    assert set(remote["overall"]) == set(local["overall"])
+    keep = ("key", "success", "steps", "camera_map")
+    assert [{k: e[k] for k in keep} for e in remote["per_episode"]] == [
+        {k: e[k] for k in keep} for e in local["per_episode"]
+    ]
+    capsys.readouterr()
+    assert main(["eval", "libero", str(checkpoint), "--server", served.uri, "--out", "x"]) == 2
+    assert "give a checkpoint or --server" in capsys.readouterr().err
