@@ -40,9 +40,9 @@ def free_port() -> int:
 class Served:
     """A real uvicorn server with the library's settings, in a thread."""
 
-    def __init__(self, model, adapter, **options):
+    def __init__(self, model, adapter, recorder=None, **options):
         self.config = ServeConfig(port=free_port(), **options)
-        self.app = create_app(model, self.config, adapter=adapter)
+        self.app = create_app(model, self.config, adapter=adapter, recorder=recorder)
         self.server = uvicorn.Server(uvicorn_config(self.app, self.config, log_level="warning"))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.thread.start()
@@ -283,3 +283,84 @@ def test_openvla_needs_one_calibrated_view(two_view_model, one_view_model):
         make_adapter("openvla", two_view_model)
     with pytest.raises(ValueError, match="--cameras must calibrate 'agentview'"):
         make_adapter("openvla", one_view_model)
+
+
+def test_serve_records_every_session_into_an_episode_store(episode, tmp_path, capsys):
+    from fourdvla.cli import main
+    from fourdvla.client import PolicyClient
+    from fourdvla.data.store import EpisodeStore
+    from fourdvla.serve.record import Recorder
+
+    model = small_model(views=("agentview",), window=5, num_frames=3, chunk=2)
+    stream = [
+        {"instruction": o["instruction"], "cameras": {"agentview": o["cameras"]["agentview"]}}
+        for o in episode[:6]
+    ]
+    recorder = Recorder(tmp_path / "rec", max_bytes=1 << 30, about={"adapter": "native"})
+    with Served(model, make_adapter("native", model), recorder=recorder) as served:
+        with PolicyClient(port=served.config.port, timeout=60) as client:
+            first = client.infer(stream[0])["actions"]
+            client.observe(stream[1])  # executing the chunk's second action
+            third = client.infer(stream[2])["actions"]
+            client.reset()
+            fourth = client.infer(stream[3])["actions"]
+        session = httpx.post(served.url + "/sessions").json()["session_id"]
+        replies = []
+        for obs in stream[4:6]:
+            body = json_numpy.dumps({**obs, "session_id": session})
+            replies.append(json_numpy.loads(httpx.post(served.url + "/act", content=body).text))
+        anonymous = httpx.post(served.url + "/act", content=json_numpy.dumps(stream[0]))
+        assert anonymous.status_code == 200  # served, not recorded: no session
+    store = EpisodeStore(tmp_path / "rec")
+    episodes = {}
+    for name in store.names():
+        with store.open(name) as reader:
+            episodes[(reader.metadata["connection"], reader.metadata["ended_by"])] = reader.load()
+    assert sorted(episodes) == [
+        ("http", "server stopped"),
+        ("websocket", "closed"),
+        ("websocket", "reset"),
+    ]
+    ws = episodes[("websocket", "reset")]
+    assert len(ws) == 3 and ws.metadata["adapter"] == "native"
+    # The action after each frame: the step's first, then the chunk's next for the observed one.
+    np.testing.assert_allclose(ws.actions, np.stack([first[0], first[1], third[0]]), atol=1e-6)
+    np.testing.assert_array_equal(ws.extras["replied"], [True, False, True])
+    np.testing.assert_allclose(ws.extras["reply_actions"][2], third, atol=1e-6)
+    for t, obs in enumerate(stream[:3]):
+        sent = obs["cameras"]["agentview"]
+        np.testing.assert_array_equal(ws.cameras["agentview"]["rgb"][t], sent["rgb"])
+        np.testing.assert_allclose(ws.cameras["agentview"]["depth"][t], sent["depth"], atol=5e-4)
+        np.testing.assert_allclose(ws.cameras["agentview"]["cam_to_base"][t], sent["cam_to_base"])
+    assert ws.instruction == stream[0]["instruction"] and np.all(np.diff(ws.timestamps) > 0)
+    np.testing.assert_allclose(episodes[("websocket", "closed")].actions, fourth[:1], atol=1e-6)
+    http = episodes[("http", "server stopped")]
+    np.testing.assert_allclose(
+        http.actions, np.stack([r["actions"][0] for r in replies]), atol=1e-6
+    )
+    assert main(["data", "info", str(tmp_path / "rec")]) == 0
+    assert "3 episodes, 6 steps" in capsys.readouterr().out
+
+
+def test_recording_is_bounded(episode, tmp_path):
+    from fourdvla.data.store import EpisodeStore
+    from fourdvla.serve.record import Recorder
+
+    obs = {"instruction": "pick", "cameras": {"agentview": episode[0]["cameras"]["agentview"]}}
+    actions = np.zeros((1, 7), np.float32)
+    # Episodes are cut at max_steps frames (what a session holds in memory).
+    recorder = Recorder(tmp_path / "steps", max_bytes=1 << 30, max_steps=2)
+    recording = recorder.recording("websocket", ("agentview",))
+    for t in range(5):
+        recording.add(obs, actions, float(t))
+    recorder.close()
+    store = EpisodeStore(tmp_path / "steps")
+    assert sorted(store.index[n]["steps"] for n in store.names()) == [1, 2, 2]
+    # Once the store holds max_bytes, nothing more is written.
+    recorder = Recorder(tmp_path / "bytes", max_bytes=1)
+    for _ in range(3):
+        recording = recorder.recording("http", ("agentview",))
+        recording.add(obs, actions, 0.0)
+        recording.cut("closed")
+    recorder.close()
+    assert len(EpisodeStore(tmp_path / "bytes")) == 1
