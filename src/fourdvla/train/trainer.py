@@ -1,5 +1,6 @@
-"""The training loop, on ``accelerate``: one code path for CPU, one GPU, DDP / FSDP and several
-nodes (launch with ``accelerate launch`` or ``torchrun``).
+"""The training loop, on ``accelerate``: one code path for CPU, one GPU, DDP, FSDP, DeepSpeed and
+several nodes (launch with ``accelerate launch --config_file configs/accelerate/<engine>.yaml``
+or ``torchrun``; docs/train-eval.md).
 
 Output folder::
 
@@ -7,7 +8,9 @@ Output folder::
       recipe.json            the recipe as run (after overrides)
       metrics.jsonl          one line per optimizer step: loss terms, learning rate, samples/s
       checkpoints/step_<n>/  model/ (a from_pretrained folder with the action statistics),
-                             accelerate's optimizer, scheduler and RNG state, trainer_state.json
+                             accelerate's state (model, optimizer, scheduler, RNG; sharded
+                             under FSDP, DeepSpeed's own files under DeepSpeed),
+                             trainer_state.json
       checkpoints/latest     the name of the newest complete checkpoint
       model/                 the final model (from_pretrained folder)
       tensorboard/<project>/ TensorBoard logs (wandb as well, when asked)
@@ -15,9 +18,13 @@ Output folder::
 Checkpoints and the final ``model/`` are written to a temporary folder, synced and renamed into
 place (``fourdvla.durable``), and ``latest`` is replaced the same way after that, so neither a
 crash nor a power cut leaves a corrupt latest checkpoint or a part of a model. ``resume=True``
-restores the model, optimizer, scheduler, RNG states and the position in the data (epoch and
-batch), so a resumed run's losses match an uninterrupted one's; a ``metrics.jsonl`` line the kill
-cut short is dropped, with a warning.
+restores the model, optimizer, scheduler and RNG states through ``accelerator.load_state`` and
+the position in the data (epoch and batch), so a resumed run's losses match an uninterrupted
+one's; a ``metrics.jsonl`` line the kill cut short is dropped, with a warning.
+
+Under FSDP or DeepSpeed ZeRO-3 no process holds the whole model, so ``model/`` folders are
+written from the full state dict accelerate gathers (``export_model``), in the same layout as
+``FourDVLA.save_pretrained`` of an unsharded model.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ import math
 import os
 import shutil
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,7 +58,15 @@ log = logging.getLogger(__name__)
 
 
 def build_model(recipe: Recipe) -> FourDVLA:
-    """The recipe's model: a fourdvla checkpoint, a local InternVL checkpoint, or a preset."""
+    """The recipe's model, with gradient checkpointing when the recipe asks for it."""
+    model = _initial_model(recipe)
+    if recipe.gradient_checkpointing:
+        enable_gradient_checkpointing(model)
+    return model
+
+
+def _initial_model(recipe: Recipe) -> FourDVLA:
+    """A fourdvla checkpoint, a local InternVL checkpoint, or a preset."""
     dtype = torch.float32  # master weights; bf16 comes from autocast
     if recipe.init_from:
         path = resolve_checkpoint(recipe.init_from)  # a folder, or a Hub repository's snapshot
@@ -65,6 +81,64 @@ def build_model(recipe: Recipe) -> FourDVLA:
         # By its own name: a repository id names the backbone in the config and the model card.
         return FourDVLA.from_internvl(recipe.init_from, dtype=dtype, **recipe.model)
     return FourDVLA.from_preset(recipe.preset, dtype=dtype, seed=recipe.seed, **recipe.model)
+
+
+def enable_gradient_checkpointing(model: FourDVLA) -> None:
+    """Recompute every vision-tower and language-model layer's activations in the backward pass
+    instead of keeping them (transformers' checkpointing of its layer blocks). Non-reentrant:
+    the layers' inputs need not require grad, and a frozen tower, run without grad, is skipped.
+    """
+    vlm = model.vlm
+    # transformers 5 renamed gradient_checkpointing_enable (now a deprecated alias).
+    enable = getattr(vlm, "activation_checkpointing_enable", None)
+    if enable is not None:
+        enable(activation_checkpointing_kwargs={"use_reentrant": False})
+    else:
+        vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+
+
+def layer_classes(model: FourDVLA) -> list[str]:
+    """The backbone's repeated blocks, FSDP's wrap units (each is gathered for its forward and
+    backward, then freed): InternVL's ``InternVLVisionLayer`` and its language model's decoder
+    layer (``Qwen2DecoderLayer``; ``LlamaDecoderLayer`` in InternVL2.5-2B), as transformers
+    lists them in ``_no_split_modules``."""
+    return sorted(model.vlm._no_split_modules)
+
+
+def _sharded_units(model: torch.nn.Module) -> str:
+    """The modules FSDP wrapped, by class, e.g. "FourDVLA x1, InternVLVisionLayer x24, ..."."""
+    from torch.distributed.fsdp import FSDPModule, FullyShardedDataParallel
+
+    names = Counter(
+        # FSDP2 swaps a module's class for an FSDP<class> subclass; FSDP1 wraps the module.
+        type(m.module if isinstance(m, FullyShardedDataParallel) else m).__name__.removeprefix(
+            "FSDP"
+        )
+        for m in model.modules()
+        if isinstance(m, (FSDPModule, FullyShardedDataParallel))
+    )
+    return ", ".join(f"{name} x{count}" for name, count in sorted(names.items()))
+
+
+def export_model(accelerator, model: torch.nn.Module, unwrapped: FourDVLA, directory) -> None:
+    """Write the from_pretrained folder of ``model`` (as accelerate prepared it) to
+    ``directory``. Every process must call it: under FSDP and ZeRO-3 gathering the full state
+    dict is a collective; the main process writes it."""
+    state = accelerator.get_state_dict(model)
+    if accelerator.is_main_process:
+        _on_weights(unwrapped, state).save_pretrained(directory)
+
+
+def _on_weights(model: FourDVLA, state: dict) -> FourDVLA:
+    """A FourDVLA with ``model``'s config and processor whose weights are the tensors of the full
+    state dict ``state``: built on the meta device and filled by assignment, so it allocates and
+    copies nothing (``model`` itself may hold only a shard)."""
+    from transformers import AutoModel
+
+    with torch.device("meta"):
+        copy = FourDVLA(model.config, AutoModel.from_config(model.vlm.config), model.processor)
+    copy.load_state_dict(state, assign=True)
+    return copy
 
 
 def parameter_groups(model: FourDVLA, weight_decay: float) -> list[dict]:
@@ -120,15 +194,48 @@ def latest_checkpoint(out: Path) -> Path | None:
     return path if (path / STATE_FILE).exists() else None
 
 
+def _fsdp_plugin(recipe: Recipe):
+    """The FSDP plugin an ``accelerate launch`` FSDP configuration asks for (accelerate passes it
+    in the environment), or None. With bf16 the gathered weights and the gradients are bf16 but
+    the gradients are reduced over the processes in float32, as torchtitan does: a bf16 sum of
+    many shards' gradients would lose their low bits."""
+    from accelerate.utils import FullyShardedDataParallelPlugin
+
+    if os.environ.get("ACCELERATE_USE_FSDP", "false").lower() != "true":
+        return None
+    plugin = FullyShardedDataParallelPlugin()  # reads the launch configuration
+    if plugin.fsdp_version == 1 and not plugin.use_orig_params:
+        # FSDP1 flattens a unit's parameters into one, which must be all trained or all frozen;
+        # with the original parameters the frozen tower keeps requires_grad=False and the
+        # optimizer (and its weight-decay groups) sees the model's own parameters.
+        raise ValueError("fsdp: FSDP1 needs fsdp_use_orig_params: true (a frozen vision tower)")
+    if recipe.precision == "bf16" and plugin.mixed_precision_policy is None:
+        if plugin.fsdp_version == 1:
+            from torch.distributed.fsdp import MixedPrecision
+
+            plugin.mixed_precision_policy = MixedPrecision(
+                param_dtype=torch.bfloat16, reduce_dtype=torch.float32, buffer_dtype=torch.float32
+            )
+        else:
+            from torch.distributed.fsdp import MixedPrecisionPolicy
+
+            plugin.mixed_precision_policy = MixedPrecisionPolicy(
+                param_dtype=torch.bfloat16, reduce_dtype=torch.float32
+            )
+    return plugin
+
+
 def _accelerator(recipe: Recipe, out: Path, wandb: bool):
     from accelerate import Accelerator
-    from accelerate.utils import DataLoaderConfiguration, ProjectConfiguration
+    from accelerate.utils import DataLoaderConfiguration, DistributedType, ProjectConfiguration
 
     if wandb and importlib.util.find_spec("wandb") is None:  # accelerate would drop it silently
         raise ValueError("wandb: the wandb package is not installed (pip install -e '.[wandb]')")
+    fsdp = _fsdp_plugin(recipe)
     accelerator = Accelerator(
         # Without a GPU, several processes (torchrun / accelerate launch) train with gloo.
         cpu=not torch.cuda.is_available(),
+        fsdp_plugin=fsdp,
         mixed_precision=recipe.precision,
         gradient_accumulation_steps=recipe.grad_accumulation,
         log_with=["tensorboard"] + (["wandb"] if wandb else []),
@@ -140,12 +247,45 @@ def _accelerator(recipe: Recipe, out: Path, wandb: bool):
         # several processes see the same samples at every step.
         dataloader_config=DataLoaderConfiguration(split_batches=True, use_seedable_sampler=True),
     )
+    if fsdp is not None and accelerator.distributed_type != DistributedType.FSDP:
+        # accelerate shards only on accelerators: on CPU it runs the processes as DDP over gloo
+        # and drops the plugin without a word, so each would hold the whole model.
+        raise ValueError(
+            f"fsdp: the launch configuration asks for FSDP but accelerate runs "
+            f"{accelerator.distributed_type.value} (it shards on GPUs only); on CPU launch with "
+            "configs/accelerate/ddp.yaml"
+        )
     if (recipe.batch_size // recipe.grad_accumulation) % accelerator.num_processes:
         raise ValueError(
             f"batch_size / grad_accumulation = {recipe.batch_size // recipe.grad_accumulation} "
             f"does not split over {accelerator.num_processes} processes"
         )
     return accelerator
+
+
+def set_cpu_threads(recipe: Recipe, accelerator) -> None:
+    """On CPU the loader workers and the training processes share the cores: each process gets
+    its share less its workers (at least one thread); more torch threads than free cores make
+    every matmul wait on a descheduled thread."""
+    if not torch.cuda.is_available():
+        cores = (os.cpu_count() or 1) // accelerator.num_processes
+        torch.set_num_threads(max(1, cores - recipe.num_workers))
+
+
+def _configure_engine(recipe: Recipe, model: FourDVLA, accelerator, micro_batch: int) -> None:
+    """What the FSDP and DeepSpeed configurations leave to the model and the recipe: FSDP's wrap
+    units (unless the configuration names them) and DeepSpeed's clipping and per-process batch
+    (which DeepSpeed applies itself, in place of the loop's)."""
+    from accelerate.utils import DistributedType
+
+    if accelerator.distributed_type == DistributedType.FSDP:
+        plugin = accelerator.state.fsdp_plugin
+        if plugin.transformer_cls_names_to_wrap is None:
+            plugin.transformer_cls_names_to_wrap = layer_classes(model)
+    elif accelerator.distributed_type == DistributedType.DEEPSPEED:
+        config = accelerator.state.deepspeed_plugin.deepspeed_config
+        config["gradient_clipping"] = recipe.max_grad_norm
+        config["train_micro_batch_size_per_gpu"] = micro_batch // accelerator.num_processes
 
 
 def _loader(recipe: Recipe, data, model: FourDVLA, accelerator, micro_batch: int):
@@ -216,10 +356,10 @@ class _Run:
         return self.recipe.batch_size // self.recipe.grad_accumulation
 
     def resume(self, checkpoint: Path) -> None:
+        """Model, optimizer, scheduler and RNG states through accelerate (each process its own
+        shard under FSDP), then the position in the data."""
         state = json.loads((checkpoint / STATE_FILE).read_text())
         self.accelerator.load_state(str(checkpoint))
-        reloaded = FourDVLA.from_pretrained(checkpoint / "model", dtype=torch.float32)
-        self.unwrapped.load_state_dict(reloaded.state_dict())
         self.step, self.epoch, self.skip = state["step"], state["epoch"], state["batch_in_epoch"]
 
     def checkpoint(self, batch_in_epoch: int) -> None:
@@ -233,9 +373,9 @@ class _Run:
             tmp.mkdir(parents=True)
         accelerator.wait_for_everyone()
         accelerator.save_state(str(tmp))
-        accelerator.wait_for_everyone()  # every process's RNG file written before the sync
+        export_model(accelerator, self.model, self.unwrapped, tmp / "model")
+        accelerator.wait_for_everyone()  # every process's state files written before the sync
         if accelerator.is_main_process:
-            self.unwrapped.save_pretrained(tmp / "model")
             state = {
                 "step": self.step,
                 "epoch": self.epoch,
@@ -304,9 +444,23 @@ class _Run:
             | {"s/s": f"{rate:.1f}"}
         )
 
+    def micro_step(self, inputs):
+        """Forward and backward of one micro-batch; clipping, AdamW and the schedule step when it
+        completes an accumulation (accelerate holds the optimizer back until then)."""
+        accelerator, model = self.accelerator, self.model
+        with accelerator.accumulate(model):
+            output = model(inputs)
+            accelerator.backward(output.loss)
+            if accelerator.sync_gradients:
+                accelerator.clip_grad_norm_(model.parameters(), self.recipe.max_grad_norm)
+            self.optimizer.step()
+            self.scheduler.step()
+            self.optimizer.zero_grad()
+        return output
+
     def epoch_steps(self, metrics, bar, tick: float, samples: int) -> int:
         """Run the current epoch until it ends or the last step; returns the samples seen."""
-        recipe, accelerator, model = self.recipe, self.accelerator, self.model
+        recipe, accelerator = self.recipe, self.accelerator
         if not self.streaming:
             self.loader.set_epoch(self.epoch)
         self.dataset.set_epoch(self.epoch)
@@ -316,14 +470,7 @@ class _Run:
         for inputs in batches:
             if self.streaming:
                 inputs = inputs.to(accelerator.device)
-            with accelerator.accumulate(model):
-                output = model(inputs)
-                accelerator.backward(output.loss)
-                if accelerator.sync_gradients:
-                    accelerator.clip_grad_norm_(model.parameters(), recipe.max_grad_norm)
-                self.optimizer.step()
-                self.scheduler.step()
-                self.optimizer.zero_grad()
+            output = self.micro_step(inputs)
             for key, value in output.losses.items():
                 sums[key] = sums.get(key, 0.0) + float(value.detach())
             samples += self.micro_batch
@@ -344,10 +491,12 @@ class _Run:
 
 def _prepare(recipe: Recipe, data, out: Path, accelerator) -> _Run:
     """Model, data, optimizer and schedule, prepared by accelerate."""
+    from accelerate.utils import DistributedType
     from transformers import get_cosine_schedule_with_warmup
 
     micro_batch = recipe.batch_size // recipe.grad_accumulation
     model = build_model(recipe)
+    _configure_engine(recipe, model, accelerator, micro_batch)
     dataset, loader, streaming = _loader(recipe, data, model, accelerator, micro_batch)
     model.processor.normalizer = dataset.normalizer  # travels with every checkpoint
     if len(loader) == 0:
@@ -371,9 +520,8 @@ def _prepare(recipe: Recipe, data, out: Path, accelerator) -> _Run:
         model, optimizer, loader, scheduler = accelerator.prepare(
             model, optimizer, loader, scheduler
         )
-    # Model weights go into the checkpoint's from_pretrained folder, not accelerate's files.
-    accelerator.register_save_state_pre_hook(lambda models, weights, _: weights.clear())
-    accelerator.register_load_state_pre_hook(lambda models, _: models.clear())
+    if accelerator.distributed_type == DistributedType.FSDP:
+        log.info("FSDP units: %s", _sharded_units(model))
     return _Run(
         recipe=recipe,
         out=out,
@@ -419,11 +567,7 @@ def train(
         check_recipe(out, recipe, allow_changed=allow_changed_config)
     accelerator = _accelerator(recipe, out, wandb)
     set_seed(recipe.seed)
-    if not torch.cuda.is_available():
-        # On CPU the loader workers and the training processes share the cores; more torch
-        # threads than free cores make every matmul wait on a descheduled thread.
-        cores = (os.cpu_count() or 1) // accelerator.num_processes
-        torch.set_num_threads(max(1, cores - recipe.num_workers))
+    set_cpu_threads(recipe, accelerator)
     run = _prepare(recipe, data, out, accelerator)
     if resume_from is not None:
         run.resume(resume_from)
@@ -452,11 +596,12 @@ def train(
     while run.step < run.total_steps:
         samples = run.epoch_steps(metrics, bar, tick, samples)
     bar.close()
+    # Through a temporary folder: a crash while saving keeps the previous model/ whole.
+    tmp = out / ".tmp_model"
     if accelerator.is_main_process:
-        # Through a temporary folder: a crash while saving keeps the previous model/ whole.
-        tmp = out / ".tmp_model"
         shutil.rmtree(tmp, ignore_errors=True)
-        run.unwrapped.save_pretrained(tmp)
+    export_model(accelerator, run.model, run.unwrapped, tmp)
+    if accelerator.is_main_process:
         replace_dir(tmp, out / "model")
         metrics.close()
     accelerator.wait_for_everyone()
