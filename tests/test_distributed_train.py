@@ -44,6 +44,10 @@ FIELDS = {
     "max_steps": 4,
 }
 MODEL = {"views": ("agentview",), "freeze_vision": True}
+# Two processes need two GPUs where there are GPUs (NCCL refuses two ranks on one device).
+two_processes = pytest.mark.skipif(
+    0 < torch.cuda.device_count() < 2, reason="two processes on one GPU"
+)
 
 
 def recipe(**changes):
@@ -131,6 +135,7 @@ def trained_parameters(**changes) -> set[str]:
     return {name for name, p in model.named_parameters() if p.requires_grad}
 
 
+@two_processes
 def test_fsdp_two_processes_match_one(store, one_process, tmp_path):
     out = tmp_path / "fsdp"
     output = run("fsdp.yaml", out, store.root)
@@ -161,6 +166,7 @@ def test_fsdp_two_processes_match_one(store, one_process, tmp_path):
     assert moments == trained and not any("vision_tower" in k for k in trained)
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="accelerate shards on GPUs")
 def test_fsdp_is_refused_where_accelerate_would_not_shard(store, tmp_path):
     # Without the lifted gate accelerate would train DDP under an FSDP configuration.
     proc = launch(
@@ -173,11 +179,12 @@ def test_fsdp_is_refused_where_accelerate_would_not_shard(store, tmp_path):
     )
     output = proc.communicate(timeout=600)[0]
     assert proc.returncode != 0
-    assert "fsdp: the launch configuration asks for FSDP but accelerate runs MULTI_CPU" in output
+    assert "FSDP: the launch configuration asks for FSDP but accelerate runs MULTI_CPU" in output
     assert not (tmp_path / "run" / "checkpoints").exists()
 
 
 @pytest.mark.slow
+@two_processes
 def test_a_killed_fsdp_run_resumes_exactly(store, tmp_path):
     changes = {"max_steps": 10}
     killed = tmp_path / "killed"
@@ -207,6 +214,7 @@ def test_a_killed_fsdp_run_resumes_exactly(store, tmp_path):
 
 
 @pytest.mark.slow
+@two_processes
 def test_fsdp_bf16_with_gradient_checkpointing(store, one_process, tmp_path):
     # bf16 compute with float32 gradient reduction, layers recomputed in the backward pass: the
     # losses follow the float32 run's to bf16 rounding, and the saved weights stay float32.
@@ -217,6 +225,7 @@ def test_fsdp_bf16_with_gradient_checkpointing(store, one_process, tmp_path):
 
 
 @pytest.mark.slow
+@two_processes
 def test_ddp_config_two_processes_match_one(store, one_process, tmp_path):
     out = tmp_path / "ddp"
     run("ddp.yaml", out, store.root, shard=False)

@@ -247,14 +247,19 @@ def _accelerator(recipe: Recipe, out: Path, wandb: bool):
         # several processes see the same samples at every step.
         dataloader_config=DataLoaderConfiguration(split_batches=True, use_seedable_sampler=True),
     )
-    if fsdp is not None and accelerator.distributed_type != DistributedType.FSDP:
-        # accelerate shards only on accelerators: on CPU it runs the processes as DDP over gloo
-        # and drops the plugin without a word, so each would hold the whole model.
-        raise ValueError(
-            f"fsdp: the launch configuration asks for FSDP but accelerate runs "
-            f"{accelerator.distributed_type.value} (it shards on GPUs only); on CPU launch with "
-            "configs/accelerate/ddp.yaml"
-        )
+    # accelerate shards only on accelerators: on CPU it runs the processes as DDP over gloo and
+    # drops an FSDP or DeepSpeed configuration without a word, so each would hold everything.
+    for engine, flag in (
+        ("FSDP", "ACCELERATE_USE_FSDP"),
+        ("DEEPSPEED", "ACCELERATE_USE_DEEPSPEED"),
+    ):
+        asked = os.environ.get(flag, "false").lower() == "true"
+        if asked and accelerator.distributed_type != DistributedType(engine):
+            raise ValueError(
+                f"{engine}: the launch configuration asks for {engine} but accelerate runs "
+                f"{accelerator.distributed_type.value} (it shards on GPUs only); on CPU launch "
+                "with configs/accelerate/ddp.yaml"
+            )
     if (recipe.batch_size // recipe.grad_accumulation) % accelerator.num_processes:
         raise ValueError(
             f"batch_size / grad_accumulation = {recipe.batch_size // recipe.grad_accumulation} "
