@@ -18,6 +18,7 @@ import dataclasses
 import json
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -181,6 +182,24 @@ def test_fsdp_is_refused_where_accelerate_would_not_shard(store, tmp_path):
     assert proc.returncode != 0
     assert "FSDP: the launch configuration asks for FSDP but accelerate runs MULTI_CPU" in output
     assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_a_checkpoint_without_accelerates_model_state_resumes(store, one_process, tmp_path):
+    # The trainer before accelerate's state held the model kept the weights in model/ only: its
+    # checkpoints are today's without accelerate's model.safetensors.
+    from fourdvla.train import train
+
+    run = tmp_path / "run"
+    shutil.copytree(one_process, run)
+    shutil.rmtree(run / "model")
+    shutil.rmtree(run / "checkpoints" / "step_0000004")
+    (run / "checkpoints" / "step_0000002" / "model.safetensors").unlink()
+    (run / "checkpoints" / "latest").write_text("step_0000002")
+    lines = (run / "metrics.jsonl").read_text().splitlines(keepends=True)
+    (run / "metrics.jsonl").write_text("".join(lines[:2]))
+    train(recipe(), store.root, run, resume=True, progress=False)
+    assert_same_weights(weights(run), weights(one_process), atol=1e-6)
+    np.testing.assert_allclose(losses(run), losses(one_process), rtol=1e-6)
 
 
 @pytest.mark.slow

@@ -364,7 +364,19 @@ class _Run:
         """Model, optimizer, scheduler and RNG states through accelerate (each process its own
         shard under FSDP), then the position in the data."""
         state = json.loads((checkpoint / STATE_FILE).read_text())
-        self.accelerator.load_state(str(checkpoint))
+        accelerator = self.accelerator
+        # accelerate's files of an unsharded run: optimizer.bin and model.safetensors.
+        files = {path.name for path in checkpoint.iterdir()}
+        if "optimizer.bin" in files and "model.safetensors" not in files:
+            # Written before accelerate's state held the model (the weights were in model/
+            # only): accelerate loads the rest, the weights come from model/.
+            hook = accelerator.register_load_state_pre_hook(lambda models, _: models.clear())
+            accelerator.load_state(str(checkpoint))
+            hook.remove()
+            weights = FourDVLA.from_pretrained(checkpoint / "model", dtype=torch.float32)
+            self.unwrapped.load_state_dict(weights.state_dict())
+        else:
+            accelerator.load_state(str(checkpoint))
         self.step, self.epoch, self.skip = state["step"], state["epoch"], state["batch_in_epoch"]
 
     def checkpoint(self, batch_in_epoch: int) -> None:
