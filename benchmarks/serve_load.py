@@ -6,6 +6,18 @@ The server runs in its own process (``fourdvla serve``, the tiny model by defaul
 are threads of this process using ``fourdvla.client.PolicyClient``, each its own episode.
 
     python benchmarks/serve_load.py --out benchmarks/results/serve_load.json
+
+``--adapters`` measures instead what each peer adapter adds per request beside the native
+protocol, in one run: a native server and an adapter server of the same tiny model side by side,
+requests alternated between them (paired: both see the machine at the same moment), each peer
+with its own client (openpi's ``WebsocketClientPolicy`` with its LIBERO harness's messages;
+OpenVLA-style json-numpy ``/act`` bodies), the native one with the same images and the
+calibration the adapter fills in. Per request: the client latency less the server's own time
+(queue + prepare + forward; OpenVLA's bare reply carries no timing, so there the latency itself),
+and the adapter's conversion alone, timed in process.
+
+    python benchmarks/serve_load.py --adapters --requests 40 \\
+        --out benchmarks/results/serve_adapters.json
 """
 
 from __future__ import annotations
@@ -112,6 +124,256 @@ def paired(port: int, policy, stream: list[dict], requests: int) -> dict:
     }
 
 
+def start_server(checkpoint: str, *options: str) -> tuple[subprocess.Popen, int]:
+    port = free_port()
+    command = [sys.executable, "-m", "fourdvla.cli", "serve", checkpoint, "--port", str(port)]
+    server = subprocess.Popen(
+        [*command, "--max-batch", "1", *options],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    return server, port
+
+
+def harness_messages(frames: list[dict]) -> tuple[list[dict], list[dict], dict]:
+    """openpi's LIBERO harness messages of ``frames`` (256 x 256, upright), the native messages
+    of the same 224 x 224 images with the K and poses the adapter would fill in, and the
+    calibration file both servers read."""
+    from openpi_client import image_tools
+    from scipy.spatial.transform import Rotation
+
+    from fourdvla.geometry import resize_intrinsics
+
+    turn = Rotation.from_euler("xyz", [np.pi, 0, 0.3])  # the hand, pointing down
+    base_in_world = np.array([-0.66, 0.0, 0.912])  # LIBERO's
+    first = frames[0]
+    ee = np.eye(4)
+    ee[:3, :3], ee[:3, 3] = turn.as_matrix(), first["state"]
+    world_to_base = np.eye(4)
+    world_to_base[:3, 3] = -base_in_world
+    wrist = first["cameras"]["wrist"]
+    cameras = {
+        "agentview": {
+            "image_size": [256, 256],
+            "K": first["cameras"]["agentview"]["K"].tolist(),
+            "cam_to_base": first["cameras"]["agentview"]["cam_to_base"].tolist(),
+        },
+        "wrist": {
+            "image_size": [256, 256],
+            "K": wrist["K"].tolist(),
+            "cam_to_ee": (np.linalg.inv(ee) @ wrist["cam_to_base"]).tolist(),
+        },
+    }
+    calibration = {"cameras": cameras, "end_effector": {"state_to_base": world_to_base.tolist()}}
+    openpi, native = [], []
+    for frame in frames:
+        images = {}
+        for view in ("agentview", "wrist"):
+            turned = np.ascontiguousarray(frame["cameras"][view]["rgb"][:, ::-1])
+            images[view] = image_tools.resize_with_pad(turned, 224, 224)
+        state = [*(frame["state"] + base_in_world), *turn.as_rotvec(), 0.039, -0.039]
+        openpi.append(
+            {
+                "observation/image": images["agentview"],
+                "observation/wrist_image": images["wrist"],
+                "observation/state": np.array(state),
+                "prompt": frame["instruction"],
+            }
+        )
+        native.append(
+            {
+                "instruction": frame["instruction"],
+                "cameras": {
+                    view: {
+                        "rgb": np.ascontiguousarray(images[view][:, ::-1]),
+                        "K": resize_intrinsics(frame["cameras"][view]["K"], (256, 256), (224, 224)),
+                        "cam_to_base": frame["cameras"][view]["cam_to_base"],
+                    }
+                    for view in ("agentview", "wrist")
+                },
+            }
+        )
+    return openpi, native, calibration
+
+
+def conversion_ms(work, items: list, repeats: int = 3) -> float:
+    """p50 of one call of ``work`` per item, in milliseconds."""
+    times = []
+    for _ in range(repeats):
+        for item in items:
+            tick = time.perf_counter()
+            work(item)
+            times.append(1e3 * (time.perf_counter() - tick))
+    return percentile(times, 50)
+
+
+def adapters(requests: int, tmp: Path) -> dict:
+    """What each adapter adds per request beside the native protocol (see the docstring)."""
+    import httpx
+    import json_numpy
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    from fourdvla.client import PolicyClient
+    from fourdvla.model import FourDVLA
+    from fourdvla.synthetic import synthetic_episode
+
+    frames = synthetic_episode(steps=requests, size=(256, 256))
+    openpi, native, calibration = harness_messages(frames)
+    cams = tmp / "cams.json"
+    cams.write_text(json.dumps(calibration))
+    two, one = str(tmp / "two"), str(tmp / "one")
+    two_views = FourDVLA.from_preset("tiny", views=("agentview", "wrist"), chunk=5)
+    two_views.save_pretrained(two)
+    one_view = FourDVLA.from_preset("tiny", views=("agentview",))
+    one_view.save_pretrained(one)
+    one_file = tmp / "one.json"
+    one_file.write_text(json.dumps({"cameras": {"agentview": calibration["cameras"]["agentview"]}}))
+    results = {}
+
+    def paired(send_native, send_peer) -> dict:
+        native_ms, peer_ms = [], []
+        for i in range(requests):
+            order = (0, 1) if i % 2 == 0 else (1, 0)  # whichever runs second finds the cores busy
+            for which in order:
+                (native_ms if which == 0 else peer_ms).append((send_native, send_peer)[which](i))
+        warm = min(5, requests // 4)  # the first steps compile and fill the window
+        native_ms, peer_ms = native_ms[warm:], peer_ms[warm:]
+        return {
+            "native_p50_ms": percentile(native_ms, 50),
+            "adapter_p50_ms": percentile(peer_ms, 50),
+            "difference_p50_ms": percentile(np.subtract(peer_ms, native_ms), 50),
+            "difference_iqr_ms": [percentile(np.subtract(peer_ms, native_ms), q) for q in (25, 75)],
+        }
+
+    def beyond_server(reply: dict, tick: float) -> float:
+        t = reply["server_timing"]
+        return 1e3 * (time.perf_counter() - tick) - (
+            t["queue_ms"] + t["prepare_ms"] + t["infer_ms"]
+        )
+
+    servers = [
+        start_server(two, "--cameras", str(cams)),
+        start_server(two, "--adapter", "openpi-libero", "--cameras", str(cams)),
+    ]
+    try:
+        ours = PolicyClient(port=servers[0][1], retries=120, retry_wait=0.5)
+        PolicyClient(port=servers[1][1], retries=120, retry_wait=0.5).close()  # up
+        theirs = WebsocketClientPolicy(host="127.0.0.1", port=servers[1][1])
+
+        def send_native(i):
+            tick = time.perf_counter()
+            return beyond_server(ours.infer(native[i]), tick)
+
+        def send_openpi(i):
+            tick = time.perf_counter()
+            return beyond_server(theirs.infer(openpi[i]), tick)
+
+        results["openpi-libero"] = {
+            "measure": "client latency less the server's own time",
+            **paired(send_native, send_openpi),
+        }
+        ours.close()
+    finally:
+        for server, _ in servers:
+            server.terminate()
+            server.wait()
+
+    servers = [
+        start_server(one, "--cameras", str(one_file)),
+        start_server(one, "--adapter", "openvla", "--cameras", str(one_file)),
+    ]
+    try:
+        PolicyClient(port=servers[0][1], retries=120, retry_wait=0.5).close()
+        PolicyClient(port=servers[1][1], retries=120, retry_wait=0.5).close()
+        urls = [f"http://127.0.0.1:{port}" for _, port in servers]
+        sessions = [httpx.post(url + "/sessions").json()["session_id"] for url in urls]
+
+        def post(which: int, body: dict) -> float:
+            text = json_numpy.dumps({**body, "session_id": sessions[which]})
+            tick = time.perf_counter()
+            reply = httpx.post(urls[which] + "/act", content=text, timeout=60)
+            reply.raise_for_status()
+            return 1e3 * (time.perf_counter() - tick)
+
+        def flat(i):  # the native flat form of the same image, with its calibration
+            camera = native[i]["cameras"]["agentview"]
+            body = {"image": camera["rgb"], "K": camera["K"], "cam_to_base": camera["cam_to_base"]}
+            return post(0, {**body, "instruction": native[i]["instruction"]})
+
+        def openvla(i):
+            camera = native[i]["cameras"]["agentview"]
+            return post(
+                1,
+                {
+                    "image": camera["rgb"],
+                    "instruction": native[i]["instruction"],
+                    "unnorm_key": "x",
+                },
+            )
+
+        results["openvla"] = {
+            "measure": "client latency (the reply carries no timing)",
+            **paired(flat, openvla),
+        }
+    finally:
+        for server, _ in servers:
+            server.terminate()
+            server.wait()
+
+    results["conversion_ms"] = conversions(
+        native, openpi, calibration, two_views, one_view, json.loads(one_file.read_text())
+    )
+    return results
+
+
+def conversions(native, openpi, calibration, two_views, one_view, one_file) -> dict:
+    """The admission work before a step is queued (decode, adapt, fill in the calibration),
+    in process: p50 ms per request for each protocol."""
+    import json_numpy
+
+    from fourdvla.calibration import parse_calibration
+    from fourdvla.serve import wire
+    from fourdvla.serve.adapters import make_adapter
+
+    full, single = parse_calibration(calibration), parse_calibration(one_file)
+    ours = make_adapter("native", two_views, full).websocket_observation
+    theirs = make_adapter("openpi-libero", two_views, full).websocket_observation
+    flat = make_adapter("native", one_view).http_observation
+    openvla = make_adapter("openvla", one_view, single).http_observation
+
+    def body(message: dict, *keys: str) -> str:
+        camera = message["cameras"]["agentview"]
+        return json_numpy.dumps(
+            {"image": camera["rgb"], **{k: camera[k] for k in keys}, "instruction": "pick"}
+        )
+
+    return {
+        "native websocket": conversion_ms(
+            lambda d: ours(wire.unpack(d)), [wire.pack(m) for m in native]
+        ),
+        "openpi-libero": conversion_ms(
+            lambda d: theirs(wire.unpack(d)), [wire.pack(m) for m in openpi]
+        ),
+        "native /act (flat form)": conversion_ms(
+            lambda b: flat(wire.from_json(b)), [body(m, "K", "cam_to_base") for m in native]
+        ),
+        "openvla": conversion_ms(lambda b: openvla(wire.from_json(b)), [body(m) for m in native]),
+    }
+
+
+def print_adapters(report: dict) -> None:
+    print(f"{'adapter':<14} {'native p50':>10} {'adapter p50':>11}  paired difference p50 (IQR)")
+    for name in ("openpi-libero", "openvla"):
+        r = report[name]
+        low, high = r["difference_iqr_ms"]
+        print(
+            f"{name:<14} {r['native_p50_ms']:>8.2f}ms {r['adapter_p50_ms']:>9.2f}ms  "
+            f"{r['difference_p50_ms']:+.2f} ms ({low:+.2f} .. {high:+.2f}): {r['measure']}"
+        )
+    for name, ms in report["conversion_ms"].items():
+        print(f"conversion in process, {name}: {ms:.3f} ms")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", help="a from_pretrained folder (default: a tiny model)")
@@ -120,7 +382,19 @@ def main() -> None:
         "--max-wait-ms", type=float, default=5.0, help="the batching server's wait for more"
     )
     parser.add_argument("--out")
+    parser.add_argument(
+        "--adapters", action="store_true", help="the peer adapters' overhead beside the native one"
+    )
     args = parser.parse_args()
+    if args.adapters:
+        with tempfile.TemporaryDirectory() as tmp:
+            report = adapters(args.requests, Path(tmp))
+        print_adapters(report)
+        if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.out).write_text(json.dumps({"args": vars(args), **report}, indent=2))
+            print(f"wrote {args.out}")
+        return
 
     from fourdvla.model import FourDVLA
     from fourdvla.policy import FourDVLAPolicy

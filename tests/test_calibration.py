@@ -399,3 +399,15 @@ def test_calib_check_on_a_libero_episode(tmp_path, capsys):
     hand = report["cameras"]["robot0_eye_in_hand"]
     # The hand moved and turned, yet its camera follows from the state (float32 proprio).
     assert hand["position_error_m"]["max"] < 1e-4 and hand["rotation_error_deg"]["max"] < 0.05
+
+
+def test_resized_intrinsics_is_the_geometry_modules():
+    from fourdvla.calibration import resized_intrinsics
+    from fourdvla.geometry import crop_intrinsics, resize_intrinsics
+
+    K = np.array([[300.0, 0.4, 130.0], [0.0, 310.0, 120.0], [0.0, 0.0, 1.0]])
+    expected = crop_intrinsics(resize_intrinsics(K, (256, 320), (179, 224)), -22, -3)
+    np.testing.assert_allclose(resized_intrinsics(K, (256, 320), (179, 224), (3, 22)), expected)
+    np.testing.assert_allclose(
+        resized_intrinsics(K, (256, 320), (128, 160)), K * [[0.5], [0.5], [1]]
+    )

@@ -364,3 +364,60 @@ def test_recording_is_bounded(episode, tmp_path):
         recording.cut("closed")
     recorder.close()
     assert len(EpisodeStore(tmp_path / "bytes")) == 1
+
+
+@pytest.mark.slow
+def test_libero_calibration_for_the_harness_matches_the_simulator():
+    """``fourdvla calib libero``'s file and the adapter, on the real harness inputs: robosuite's
+    state observables and the turned render. The wrist pose and K the adapter builds equal the
+    simulator's own at every step of a moving, turning hand, and the image is the upright one."""
+    pytest.importorskip("libero.libero", reason="needs the sim extra")
+    from fourdvla.calib import libero_cell
+    from fourdvla.sim.env import LiberoEnv
+
+    views = ("agentview", "robot0_eye_in_hand")
+    model = small_model(views=views, chunk=5)
+    adapter = make_adapter(
+        "openpi-libero", model, parse_calibration(libero_cell("libero_spatial", 0, 128))
+    )
+    env = LiberoEnv("libero_spatial", 0, views, height=128, width=128, hard_reset=False)
+    try:
+        env.reset(3, seed=0)
+        for _ in range(4):
+            truth = {v: env.camera(v) for v in views}
+            raw = env.raw._get_observations(force_update=True)  # what the harness reads
+            quat = raw["robot0_eef_quat"]
+            element = {
+                "prompt": env.instruction,
+                "observation/state": np.concatenate(
+                    [
+                        raw["robot0_eef_pos"],
+                        Rotation.from_quat(quat).as_rotvec(),
+                        raw["robot0_gripper_qpos"],
+                    ]
+                ),
+            }
+            for key, view in zip(
+                ("observation/image", "observation/wrist_image"), views, strict=True
+            ):
+                turned = np.ascontiguousarray(
+                    truth[view]["rgb"][::-1][::-1, ::-1]
+                )  # robosuite's, turned
+                element[key] = image_tools.resize_with_pad(turned, 112, 112)
+            seen = adapter.websocket_observation(element)
+            for view in views:
+                np.testing.assert_array_equal(
+                    seen["cameras"][view]["rgb"],
+                    image_tools.resize_with_pad(truth[view]["rgb"], 112, 112),
+                )
+                np.testing.assert_allclose(
+                    seen["cameras"][view]["K"],
+                    resize_intrinsics(truth[view]["K"], (128, 128), (112, 112)),
+                    atol=1e-9,
+                )
+                np.testing.assert_allclose(
+                    seen["cameras"][view]["cam_to_base"], truth[view]["cam_to_base"], atol=1e-6
+                )
+            env.step(np.array([0.8, -0.5, -0.6, 0.0, 0.0, 0.5, 1.0]))
+    finally:
+        env.close()

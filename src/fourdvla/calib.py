@@ -17,6 +17,9 @@ for an eye-in-hand camera), with ``geometry.project``. Written to ``out``:
   metadata names a ``simulator``: the stored K and ``cam_to_base`` are the truth), the error
   against the truth: the end effector's reprojection error (pixels) and the camera's position
   (m) and orientation (degrees) errors.
+
+``fourdvla calib libero`` writes the calibration file of a LIBERO scene for openpi's LIBERO
+harness (``--adapter openpi-libero``), read from the simulator (``libero_cell``).
 """
 
 from __future__ import annotations
@@ -35,6 +38,47 @@ RED, GREEN = (255, 40, 40), (40, 230, 40)
 MIN_SIDE = 256  # pixels: small stored images are enlarged (nearest) so the markers show
 CLOUD_POINTS = 6000  # per camera, drawn at random from the valid depth pixels
 WORKSPACE_M = 0.6  # the point cloud's half width at least, metres
+
+
+def libero_cell(suite: str, task: int, size: int = 256) -> dict:
+    """The calibration file (as a dict) of a LIBERO scene as openpi's LIBERO harness sees it:
+    ``agentview`` fixed and ``robot0_eye_in_hand`` eye-in-hand, K for ``size`` x ``size``
+    upright images, and the end-effector pose of the harness's state: robosuite's
+    ``robot0_eef_pos`` (the grip site) and ``robot0_eef_quat`` (the hand body's orientation),
+    both in the simulator's world frame, hence ``state_to_base`` the world-to-base transform.
+    The hand-eye transform is read at the first init state after the wait steps; it is rigid,
+    so any state gives the same."""
+    from fourdvla.sim.env import LiberoEnv  # the sim extra
+
+    cameras = ("agentview", "robot0_eye_in_hand")
+    env = LiberoEnv(suite, task, cameras, height=size, width=size, hard_reset=False)
+    try:
+        env.reset(0, seed=0)
+        robot = env.raw.robots[0]
+        hand = env.sim.model.body_name2id(robot.robot_model.eef_name)
+        state_pose = np.eye(4)  # the pose openpi's state names, world frame
+        state_pose[:3, :3] = env.sim.data.body_xmat[hand].reshape(3, 3)
+        state_pose[:3, 3] = env.sim.data.site_xpos[robot.eef_site_id]
+        base = env.base_pose()
+        front, wrist = env.camera(cameras[0]), env.camera(cameras[1])
+    finally:
+        env.close()
+    hand_eye = np.linalg.inv(state_pose) @ base @ wrist["cam_to_base"]
+    return {
+        "cameras": {
+            cameras[0]: {
+                "image_size": [size, size],
+                "K": front["K"].tolist(),
+                "cam_to_base": front["cam_to_base"].tolist(),
+            },
+            cameras[1]: {
+                "image_size": [size, size],
+                "K": wrist["K"].tolist(),
+                "cam_to_ee": hand_eye.tolist(),
+            },
+        },
+        "end_effector": {"rotation": "rotvec", "state_to_base": np.linalg.inv(base).tolist()},
+    }
 
 
 def open_episode(path: str | Path, name: str | None = None) -> EpisodeReader:

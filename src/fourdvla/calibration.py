@@ -26,7 +26,7 @@ Euler angles in radians by default, the layout of the project's LIBERO and DROID
 ``rotvec`` for an axis-angle vector), both in the frame ``state_to_base`` takes to the robot
 base (the identity by default: the state is in the base frame).
 
-K is scaled with the image that arrives (``geometry.resize_intrinsics``); an image of another
+K is scaled with the image that arrives (``resized_intrinsics``); an image of another
 aspect ratio is refused, since it was cropped or padded and no scaling makes K right for it.
 Everything is checked when the file is read (``observation.validate_calibration``: finite,
 pinhole with positive focal lengths, rigid), and errors name the camera and the field.
@@ -41,12 +41,27 @@ from pathlib import Path
 
 import numpy as np
 
-from fourdvla.geometry import ROTATION_FORMATS, resize_intrinsics, rigidity_error, rotation_from
+from fourdvla.geometry import ROTATION_FORMATS, rigidity_error, rotation_from
 from fourdvla.observation import RIGID_TOLERANCE, validate_calibration
 
 CAMERA_KEYS = ("image_size", "K", "cam_to_base", "cam_to_ee")
 END_EFFECTOR_KEYS = ("rotation", "state_to_base")
 ASPECT_TOLERANCE = 0.01  # relative: rounding a resize to whole pixels changes it a little
+
+
+def resized_intrinsics(K, src_hw, dst_hw, shift=(0.0, 0.0)) -> np.ndarray:
+    """``geometry.resize_intrinsics`` from ``src_hw`` to ``dst_hw`` (height, width), then the
+    principal point moved by ``shift`` = (du, dv) pixels (``crop_intrinsics`` of a negative
+    corner: padding), in numpy. It runs on the server's admission threads, where torch ops (the
+    geometry module's) cost a loaded machine ~13 ms a request beside the model's thread
+    (``benchmarks/serve_load.py --adapters``: openpi-libero's overhead fell to the native
+    protocol's without them)."""
+    K = np.array(K, dtype=np.float64)
+    K[0] *= dst_hw[1] / src_hw[1]
+    K[1] *= dst_hw[0] / src_hw[0]
+    K[0, 2] += shift[0]
+    K[1, 2] += shift[1]
+    return K
 
 
 @dataclass(frozen=True)
@@ -96,7 +111,7 @@ class CameraCalibration:
                 f"the calibrated {h0}x{w0}, so K cannot be scaled to it (cropped or padded?); "
                 "send its K"
             )
-        return resize_intrinsics(self.K, self.image_size, (height, width))
+        return resized_intrinsics(self.K, self.image_size, (height, width))
 
     def pose(self, ee_pose: np.ndarray | None) -> np.ndarray:
         """cam_to_base (4, 4): the fixed pose, or ``ee_pose @ cam_to_ee``."""

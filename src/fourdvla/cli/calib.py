@@ -1,12 +1,13 @@
-"""``fourdvla calib check``: a calibration file against a stored episode."""
+"""``fourdvla calib check | libero``: a calibration file against a stored episode; a LIBERO
+scene's file for openpi's harness."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from fourdvla.calib import check_calibration, open_episode
-from fourdvla.calibration import load_calibration
+from fourdvla.calib import check_calibration, libero_cell, open_episode
+from fourdvla.calibration import load_calibration, parse_calibration
 
 
 def check_command(args: argparse.Namespace) -> int:
@@ -34,4 +35,17 @@ def check_command(args: argparse.Namespace) -> int:
     if report["not_calibrated"]:
         print(f"  not in the file: {', '.join(report['not_calibrated'])}")
     print(f"wrote {', '.join(report['outputs'])} to {out}")
+    return 0
+
+
+def libero_command(args: argparse.Namespace) -> int:
+    """Write a LIBERO scene's calibration file for ``serve --adapter openpi-libero``."""
+    import yaml  # the serve extra
+
+    cell = libero_cell(args.suite, args.task, args.size)
+    parse_calibration(cell)  # the checks the server applies
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(yaml.safe_dump(cell, sort_keys=False))
+    print(f"wrote {out}: {', '.join(cell['cameras'])} of {args.suite} task {args.task}")
     return 0

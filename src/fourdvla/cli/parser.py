@@ -282,6 +282,16 @@ def add_calib(commands) -> None:
     check.add_argument("--cameras", required=True, help="the calibration file (YAML or JSON)")
     check.add_argument("--episode", help="which episode of a store (default: the first)")
     check.add_argument("--out", help="default outputs/calib_check/<episode>")
+    libero = _command(
+        calib_commands,
+        "libero",
+        "calib:libero_command",
+        help="write a LIBERO scene's calibration file for serve --adapter openpi-libero",
+    )
+    libero.add_argument("--suite", default="libero_spatial")
+    libero.add_argument("--task", type=int, default=0)
+    libero.add_argument("--size", type=int, default=256, help="the harness's render size")
+    libero.add_argument("--out", default="libero_cams.yaml")
 
 
 def add_serve(commands) -> None:

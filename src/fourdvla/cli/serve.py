@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import torch
 
 from fourdvla.calibration import load_calibration
 from fourdvla.eval.runner import checkpoint_hash
 from fourdvla.model import FourDVLA
+from fourdvla.model.hub import resolve_checkpoint
 
 
 def serve_command(args: argparse.Namespace) -> int:
@@ -42,16 +42,17 @@ def serve_command(args: argparse.Namespace) -> int:
     # The file is checked before the model loads (minutes for a large one), its camera names
     # against the model's views once it has.
     calibration = load_calibration(args.cameras) if args.cameras else None
+    folder = resolve_checkpoint(args.checkpoint)  # a Hub id: its cached snapshot
     about = {"checkpoint": args.checkpoint}
-    if (Path(args.checkpoint) / "model.safetensors").exists():
-        about["checkpoint_sha256"] = checkpoint_hash(args.checkpoint)
+    if (folder / "model.safetensors").exists():  # named in the metadata (remote evaluation)
+        about["checkpoint_sha256"] = checkpoint_hash(folder)
     recorder = None
     if args.record:
         recorder = Recorder(
             args.record, args.record_max_mb << 20, about={**about, "adapter": args.adapter}
         )
     serve(
-        lambda: FourDVLA.from_pretrained(args.checkpoint, dtype=dtype, device=args.device),
+        lambda: FourDVLA.from_pretrained(folder, dtype=dtype, device=args.device),
         config,
         lambda model: make_adapter(args.adapter, model, calibration),
         recorder,

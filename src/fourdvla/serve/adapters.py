@@ -45,8 +45,8 @@ import json_numpy
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fourdvla.calibration import Calibration
-from fourdvla.geometry import change_robot_frame, crop_intrinsics, resize_intrinsics, valid_depth
+from fourdvla.calibration import Calibration, resized_intrinsics
+from fourdvla.geometry import change_robot_frame, valid_depth
 from fourdvla.serve import wire
 
 ADAPTERS = ("native", "openpi-libero", "openvla")
@@ -220,8 +220,7 @@ class OpenpiLibero(Native):
         ratio = max(w0 / width, h0 / height)
         rh, rw = int(h0 / ratio), int(w0 / ratio)
         top, left = max(0, int((height - rh) / 2)), max(0, int((width - rw) / 2))
-        K = resize_intrinsics(calibrated.K, (h0, w0), (rh, rw))
-        camera["K"] = crop_intrinsics(K, -top, -(width - left - rw))
+        camera["K"] = resized_intrinsics(calibrated.K, (h0, w0), (rh, rw), (width - left - rw, top))
         if depth_key in message:
             depth = message[depth_key]
             if isinstance(depth, np.ndarray) and depth.ndim == 3 and depth.shape[2] == 1:
