@@ -17,7 +17,14 @@ from fourdvla.cli.parser import build_parser
 __all__ = ["build_parser", "main"]
 
 # The extra each command needs beyond the core package.
-EXTRAS = {"demo": "sim,train", "sim": "sim", "train": "train", "eval": "sim", "serve": "serve"}
+EXTRAS = {
+    "demo": "sim,train",
+    "sim": "sim",
+    "train": "train",
+    "eval": "sim",
+    "serve": "serve",
+    "calib": "sim",
+}
 
 
 def main(argv: list[str] | None = None) -> int:
