@@ -89,7 +89,7 @@ def enable_gradient_checkpointing(model: FourDVLA) -> None:
     the layers' inputs need not require grad, and a frozen tower, run without grad, is skipped.
     """
     vlm = model.vlm
-    # transformers 5 renamed gradient_checkpointing_enable (now a deprecated alias).
+    # Later transformers 5 releases renamed it (the old name warns); earlier ones have only it.
     enable = getattr(vlm, "activation_checkpointing_enable", None)
     if enable is not None:
         enable(activation_checkpointing_kwargs={"use_reentrant": False})
