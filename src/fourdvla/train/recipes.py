@@ -177,7 +177,9 @@ class Recipe:
     max_grad_norm: float = 1.0
     """Gradient clipping."""
     gradient_checkpointing: bool = False
-    """Recompute LM and vision layers in the backward pass (less memory, ~1/3 more compute)."""
+    """Recompute the language model's and a trained vision tower's layers in the backward pass
+    (transformers' non-reentrant checkpointing): less activation memory, 18-28% more step time in
+    benchmarks/train_throughput.py."""
     seed: int = 0
     """Everything random (init, data order, augmentation) derives from it."""
 
