@@ -149,14 +149,15 @@ def test_a_killed_run_resumes_exactly(store, tmp_path):
         stderr=subprocess.DEVNULL,
         start_new_session=True,
     )
-    first = killed / "checkpoints" / "step_0000003" / "trainer_state.json"
+    # ``latest`` is written after the checkpoint folder is renamed into place: kill after it.
+    latest_file = killed / "checkpoints" / "latest"
     deadline = time.time() + 300
-    while not first.exists():
+    while not latest_file.exists():
         assert proc.poll() is None and time.time() < deadline, "no checkpoint was written"
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    latest = (killed / "checkpoints" / "latest").read_text()
+    latest = latest_file.read_text()
     assert not (killed / "model").exists() and latest.startswith("step_")
     subprocess.run(cli(*common, "--out", str(killed), "--resume"), check=True, capture_output=True)
     whole = tmp_path / "whole"
