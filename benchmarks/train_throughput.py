@@ -17,7 +17,7 @@ on a GPU, in MiB (``peak_mb``: 2^20 bytes). A two-process configuration whose ex
 (twice the one-process peak) would not fit in the machine's available memory is skipped, and the
 reason recorded.
 
-On CPU the trainer gives each process its share of the cores (``trainer.set_cpu_threads``), so
+On CPU the trainer gives each process its share of the cores (``engine.set_cpu_threads``), so
 one process runs on every core and two on half each; ``--one-thread`` configurations also run as
 one process on one thread, which tells the cost of threads from that of processes. Each row
 records the machine's 1-minute load average before and after it: on a shared machine the
@@ -97,13 +97,13 @@ def worker(args: argparse.Namespace) -> None:
     import torch
     from accelerate.utils import set_seed
 
-    from fourdvla.train import trainer
+    from fourdvla.train import engine, trainer
 
     recipe = recipe_for(args.config, args.batch, args.checkpointing)
     out = Path(args.result_dir) / "run"
-    accelerator = trainer._accelerator(recipe, out, wandb=False)
+    accelerator = engine.make_accelerator(recipe, out, wandb=False)
     set_seed(recipe.seed)
-    trainer.set_cpu_threads(recipe, accelerator)
+    engine.set_cpu_threads(recipe, accelerator)
     if args.threads:
         torch.set_num_threads(args.threads)
     run = trainer._prepare(recipe, args.data, out, accelerator)

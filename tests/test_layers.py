@@ -13,6 +13,7 @@ ALLOWED = {
     "durable": set(),
     "observation": {"geometry"},
     "normalize": {"observation"},
+    "calibration": {"geometry", "observation"},
     "model": {"geometry", "normalize", "observation"},
     "sampling": {"model"},
     "policy": {"model", "normalize", "observation", "sampling"},
@@ -22,11 +23,12 @@ ALLOWED = {
     "data": {"durable", "geometry", "jobs", "model", "normalize", "observation", "sampling", "sim"},
     "synthetic_droid": {"data", "geometry", "sim"},
     "train": {"data", "durable", "model"},
-    "eval": {"jobs", "model", "policy", "sim"},
-    "serve": {"observation", "policy"},
+    "eval": {"client", "jobs", "model", "policy", "sim"},
+    "serve": {"calibration", "data", "geometry", "observation", "policy"},
     "client": {"serve"},
     "experiments": {"data", "eval", "model", "sim", "train"},
     "demo": {"data", "eval", "policy", "train"},
+    "calib": {"calibration", "data", "geometry", "sim"},
 }
 EXTRAS = ("sim", "train", "serve", "droid", "rlds", "h5py", "LIBERO", "robosuite", "extra")
 

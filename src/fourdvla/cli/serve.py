@@ -14,9 +14,9 @@ from fourdvla.model.hub import resolve_checkpoint
 
 def serve_command(args: argparse.Namespace) -> int:
     """Serve a checkpoint over websocket (openpi protocol) and HTTP."""
-    from fourdvla.serve.adapters import make_adapter
+    from fourdvla.serve.adapters import make_adapter  # the serve extra: json-numpy
     from fourdvla.serve.config import ServeConfig, read_api_key  # the serve extra
-    from fourdvla.serve.record import Recorder
+    from fourdvla.serve.record import Recorder  # the serve extra: h5py
     from fourdvla.serve.server import serve  # the serve extra: fastapi, json-numpy
 
     config = ServeConfig(

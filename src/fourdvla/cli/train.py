@@ -81,7 +81,7 @@ def train_command(args: argparse.Namespace) -> int:
     command = parse_command(args.argv)
     recipe = command.settings
     if command.plan:
-        from fourdvla.train.plan import format_plan, memory_plan
+        from fourdvla.train.plan import format_plan, memory_plan  # the train extra's package
 
         print(format_plan(recipe, *memory_plan(recipe)))
         return 0
@@ -89,7 +89,7 @@ def train_command(args: argparse.Namespace) -> int:
         raise ValueError("data and out: training needs --data STORE and --out FOLDER")
     if not command.wandb and (command.wandb_entity or command.wandb_run_name):
         raise ValueError("wandb-entity and wandb-run-name: name a wandb run; add --wandb")
-    from fourdvla.train import train
+    from fourdvla.train import train  # the train extra (accelerate), loaded to run only
 
     summary = train(
         recipe,
