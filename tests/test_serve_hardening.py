@@ -491,8 +491,9 @@ def test_sigterm_answers_the_steps_in_flight(model, stream, expected, tmp_path):
     model.save_pretrained(tmp_path / "ckpt")
     port = free_port()
     command = [sys.executable, "-m", "fourdvla.cli", "serve", str(tmp_path / "ckpt")]
+    grace = ("--shutdown-grace", "60")
     process = subprocess.Popen(
-        [*command, "--port", str(port), "--max-wait-ms", "1500", "--max-batch", "4"],
+        [*command, "--port", str(port), "--max-wait-ms", "1500", "--max-batch", "4", *grace],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
@@ -517,7 +518,9 @@ def test_sigterm_answers_the_steps_in_flight(model, stream, expected, tmp_path):
         assert isinstance(got["reply"], dict), got["reply"]
         np.testing.assert_allclose(got["reply"]["actions"], expected[1], atol=1e-5)
         assert process.wait(timeout=30) == 0, process.stderr.read()[-2000:]
-        assert time.perf_counter() - tick < 8
+        # Done when the step is answered, not at the end of the grace (60 s): the bound is far
+        # from both, so a loaded machine's slower exit cannot fail it.
+        assert time.perf_counter() - tick < 30
     finally:
         if process.poll() is None:
             process.kill()
