@@ -8,25 +8,34 @@ head, side by side.
 - uniform / grid / Q-Former / adaptive: the other samplers at the same n and k, cached
   (``docs/ablations.md``);
 - autoregressive / diffusion head: single frame with the other heads (the paper's head table
-  compares FPS at one frame: MLP 12.6, AR 0.6, diffusion 8.7).
+  compares FPS at one frame: MLP 12.6, AR 0.6, diffusion 8.7);
+- the history budget options (``docs/ablations.md``), MBS cached: history features derived from
+  the current encode (``history_from_current``, no 224 x 224 vision pass), 16 or 4 tokens a
+  history frame (``history_pool`` 2 or 4), and both together.
 
 All run on one random-init model (the InternVL2.5-1B architecture by default, bf16, CPU;
 ``--device cuda`` for a GPU) and the same synthetic calibrated RGB-D episode. Latency: the
 policies take turns on each step in one process (rotating who goes first), so drift in the
 machine's speed hits them alike.
 Peak memory: each configuration again in its own process, so each peak is its own (resident
-memory on CPU, allocated GPU memory on CUDA). Also times the components (vision tower per
-resolution, language model per prompt length) and the ratio they imply on their own, a floor no
-caching can beat. Prints a table and the ratios to single frame; writes JSON with ``--out``.
+memory on CPU, allocated GPU memory on CUDA); that process then counts the floating-point
+operations of one more step (torch's FlopCounterMode, attention through the math kernel). Also
+times the components (vision tower per resolution, language model per prompt length,
+preprocessing per view) and the ratio they imply on their own, a floor no caching can beat, and
+measures how many leading prompt positions two consecutive steps share (the keys and values a
+prefix cache could reuse). Prints a table and the ratios to single frame; writes JSON with
+``--out``.
 
     python benchmarks/step_latency.py                      # InternVL2.5-1B, bf16
     python benchmarks/step_latency.py --preset tiny --steps 4
     python benchmarks/step_latency.py --device cuda --out benchmarks/results/step_latency_gpu.json
+    python benchmarks/step_latency.py --configs "single frame;MBS, cached;derived history"
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import resource
 import statistics
@@ -47,6 +56,23 @@ CONFIGS = {
     "adaptive": ({"sampler": "adaptive"}, True),
     "AR head": ({"num_frames": 1, "head": "autoregressive"}, True),
     "diffusion head": ({"num_frames": 1, "head": "diffusion"}, True),
+    "derived history": ({"history_from_current": True}, True),
+    "16 tokens a frame": ({"history_pool": 2}, True),
+    "4 tokens a frame": ({"history_pool": 4}, True),
+    "derived + 16 tokens": ({"history_from_current": True, "history_pool": 2}, True),
+    "derived + 4 tokens": ({"history_from_current": True, "history_pool": 4}, True),
+}
+# Named lists for --configs: the history budget options beside single frame and the paper's.
+GROUPS = {
+    "budget": [
+        "single frame",
+        "MBS, cached",
+        "derived history",
+        "16 tokens a frame",
+        "4 tokens a frame",
+        "derived + 16 tokens",
+        "derived + 4 tokens",
+    ],
 }
 WINDOW = 20
 
@@ -73,6 +99,17 @@ def build(args: argparse.Namespace):
         num_frames=6,
     )
     return model.to(args.device).eval()
+
+
+def counted_gflops(fn) -> float:
+    """Floating-point operations of ``fn()`` in GFLOP, attention included by running it through
+    the math kernel while counting (the fused kernels are opaque to the counter)."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops() / 1e9
 
 
 def synchronize(device: str) -> None:
@@ -126,7 +163,8 @@ def latency(args: argparse.Namespace) -> dict:
 
 def memory(args: argparse.Namespace, name: str) -> dict:
     """Peak memory of ``name`` and that of the model alone, in MB: resident set size on CPU,
-    allocated device memory on CUDA."""
+    allocated device memory on CUDA; then the operations of one more step (``step_gflops``:
+    everything the step runs, the new frame's history encode included)."""
     import torch
 
     gpu = args.device.startswith("cuda")
@@ -140,17 +178,21 @@ def memory(args: argparse.Namespace, name: str) -> dict:
         peak = torch.cuda.max_memory_allocated() / 2**20
     else:
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"peak_mb": peak, "model_mb": after_build}
+    last = episode(args, WINDOW // 2 + 1)[-1]
+    return {
+        "peak_mb": peak,
+        "model_mb": after_build,
+        "step_gflops": counted_gflops(lambda: policy.step(last)),
+    }
 
 
 def components(args: argparse.Namespace) -> dict:
     """Where a step's time goes: the vision tower at each resolution and the language model at
     the sequence lengths of the single-frame and the 5-history-frame prompts, in milliseconds and
-    in floating-point operations (counted by torch's FlopCounterMode, attention included by
-    running it through the math kernel while counting)."""
+    in floating-point operations (:func:`counted_gflops`); preprocessing of one view at each size
+    in milliseconds; the attention kernels the backbone runs; and the prompt prefix two
+    consecutive MBS steps share."""
     import torch
-    from torch.nn.attention import SDPBackend, sdpa_kernel
-    from torch.utils.flop_counter import FlopCounterMode
 
     model = build(args)
     cfg, dtype = model.config, model.dtype
@@ -167,11 +209,6 @@ def components(args: argparse.Namespace) -> dict:
             times.append((time.perf_counter() - tick) * 1e3)
         return statistics.median(times)
 
-    def gflops(fn):
-        with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
-            fn()
-        return counter.get_total_flops() / 1e9
-
     passes = {}
     for name, size in (("vision_current", cfg.current_size), ("vision_history", cfg.history_size)):
         pixels = torch.zeros(1, 3, *size, dtype=dtype, device=args.device)
@@ -186,13 +223,54 @@ def components(args: argparse.Namespace) -> dict:
     with torch.no_grad():
         for name, fn in passes.items():
             out[f"{name}_ms"] = median_ms(fn)
-            out[f"{name}_gflops"] = gflops(fn)
+            out[f"{name}_gflops"] = counted_gflops(fn)
     # What a cached step must still do beyond a single-frame one: encode the new frame at the
     # history size, and run the language model over the longer prompt.
     for unit in ("ms", "gflops"):
         current, history, single, history5 = (out[f"{name}_{unit}"] for name in passes)
         out[f"floor_ratio_{unit}"] = (current + history + history5) / (current + single)
+
+    camera = episode(args, 1)[0]["cameras"][cfg.views[0]]
+    out.update(preprocessing_ms(model, camera, median_ms))
+    out["attn_implementation"] = {
+        "vision": model.vlm.config.vision_config._attn_implementation,
+        "text": model.vlm.config.text_config._attn_implementation,
+    }
+    out.update(shared_prefix(args, model))
     return out
+
+
+def preprocessing_ms(model, camera: dict, median_ms) -> dict:
+    """Milliseconds to preprocess one camera at the current and at the history size: a step with
+    history makes both for the primary view (``processor.frame_views``), so fusing them into one
+    resize could save at most the second."""
+    cfg, processor = model.config, model.processor
+    return {
+        "preprocess_current_ms": median_ms(lambda: processor.view(camera, cfg.current_size)),
+        "preprocess_history_ms": median_ms(lambda: processor.view(camera, cfg.history_size)),
+    }
+
+
+def shared_prefix(args: argparse.Namespace, model) -> dict:
+    """How many leading positions of the language model's input consecutive MBS cached steps
+    share exactly, once the history is full: all that a key/value cache of an unchanged prompt
+    prefix could skip (the current frame's tokens follow the first few and change every step).
+    """
+    policy = policy_for(model, "MBS, cached")
+    seen = []
+    hook = model.vlm.language_model.register_forward_pre_hook(
+        lambda module, a, kwargs: seen.append(kwargs["inputs_embeds"][0].detach().clone()),
+        with_kwargs=True,
+    )
+    for obs in episode(args, 9):
+        policy.step(obs)
+    hook.remove()
+    shared = []
+    for before, after in itertools.pairwise(seen[6:]):  # from the first full history on
+        length = min(len(before), len(after))
+        same = (before[:length] == after[:length]).all(dim=-1)
+        shared.append(int(same.long().cumprod(0).sum()))
+    return {"shared_prefix_tokens": min(shared), "shared_prefix_of": len(seen[-1])}
 
 
 def main() -> None:
@@ -207,12 +285,13 @@ def main() -> None:
     parser.add_argument(
         "--configs",
         default=";".join(CONFIGS),
-        help=f"separated by ';', single frame first (default: all of {'; '.join(CONFIGS)})",
+        help=f"separated by ';', single frame first (default: all of {'; '.join(CONFIGS)}), or "
+        f"the name of a group: {', '.join(GROUPS)}",
     )
     parser.add_argument("--out", help="write the results as JSON here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    args.configs = args.configs.split(";")
+    args.configs = GROUPS.get(args.configs, args.configs.split(";"))
     unknown = [c for c in args.configs if c not in CONFIGS]
     if unknown or args.configs[0] != "single frame":
         parser.error(f"--configs: unknown {unknown}, or single frame not first")
@@ -265,8 +344,9 @@ def main() -> None:
         f"window {WINDOW}; median of {args.steps} steps after {args.warmup}"
     )
     print(f"memory: {memory_kind}")
-    header = f"{'config':<15} {'history':>7} {'ms/step':>9} {'steps/s':>8} {'x single':>9} "
-    print(header + f"{'paired x':>9} {'peak MB':>9} {'x single':>9} {'+MB over model':>15}")
+    header = f"{'config':<20} {'history':>7} {'ms/step':>9} {'steps/s':>8} {'x single':>9} "
+    header += f"{'paired x':>9} {'GFLOP':>7} {'x ops':>6} "
+    print(header + f"{'peak MB':>9} {'x single':>9} {'+MB over model':>15}")
     for r in results:
         r["latency_ratio"] = r["median_ms"] / base["median_ms"]
         # Step t of every configuration ran within seconds of the others: the median of the
@@ -275,9 +355,11 @@ def main() -> None:
         r["paired_ratio"] = statistics.median(mine / single for mine, single in pairs)
         r["memory_ratio"] = r["peak_mb"] / base["peak_mb"]
         r["steps_per_s"] = 1e3 / r["median_ms"]
+        r["ops_ratio"] = r["step_gflops"] / base["step_gflops"]
         print(
-            f"{r['config']:<15} {r['history_frames']:>7} {r['median_ms']:>9.1f} "
+            f"{r['config']:<20} {r['history_frames']:>7} {r['median_ms']:>9.1f} "
             f"{r['steps_per_s']:>8.2f} {r['latency_ratio']:>9.2f} {r['paired_ratio']:>9.2f} "
+            f"{r['step_gflops']:>7.0f} {r['ops_ratio']:>6.2f} "
             f"{r['peak_mb']:>9.0f} {r['memory_ratio']:>9.3f} {r['peak_mb'] - r['model_mb']:>15.0f}"
         )
     by_name = {r["config"]: r for r in results}
@@ -289,6 +371,15 @@ def main() -> None:
             f"implementation: 160.0 / 76.5 = 2.09x); no cache / single frame = "
             f"{uncached['latency_ratio']:.2f}x; no cache / cached = "
             f"{uncached['median_ms'] / cached['median_ms']:.2f}x"
+        )
+    budget = [r for r in results if r["config"] in GROUPS["budget"][2:]]
+    if budget:
+        best = min(budget, key=lambda r: r["paired_ratio"])
+        print(
+            f"history budget options: the fastest, {best['config']}, "
+            f"{best['paired_ratio']:.2f}x single frame paired (goal <= 1.15x: "
+            f"{'met' if best['paired_ratio'] <= 1.15 else 'not met'}), "
+            f"{best['ops_ratio']:.2f}x in operations"
         )
     if "AR head" in by_name:
         print(
@@ -314,6 +405,12 @@ def main() -> None:
         f"short prompt): {parts['floor_ratio_ms']:.2f}x in time; {parts['floor_ratio_gflops']:.2f}x"
         f" in operations, ({ops[0]:.4g} + {ops[1]:.4g} + {ops[3]:.4g}) / ({ops[0]:.4g} + "
         f"{ops[2]:.4g}) GFLOP"
+    )
+    print(
+        f"preprocessing one view: {parts['preprocess_current_ms']:.1f} ms at the current size, "
+        f"{parts['preprocess_history_ms']:.1f} ms at the history size; "
+        f"attention: {parts['attn_implementation']}; consecutive MBS steps share the first "
+        f"{parts['shared_prefix_tokens']} of {parts['shared_prefix_of']} language-model inputs"
     )
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

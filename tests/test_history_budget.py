@@ -161,22 +161,19 @@ def test_derived_history_features_are_the_pooled_current_encode(episode):
     np.testing.assert_allclose(cached.features[None].numpy(), expected, atol=1e-5)
 
 
-def test_derived_history_points_are_the_history_patches(episode):
-    """The points of a derived history frame come from the current-size depth in 28-pixel
-    patches; they are the same patches as the paper's 14-pixel patches at the history size."""
+def test_a_derived_history_frame_differs_from_the_papers_in_its_pixels_only(episode):
     model = budget_model(history_from_current=True)
     proc, cfg = model.processor, model.config
     camera = episode[7]["cameras"]["agentview"]
-    derived = proc.history_view(camera)
-    paper = proc.view(camera, cfg.history_size)
-    both = derived.point_mask & paper.point_mask
-    assert both.sum() >= 0.9 * paper.point_mask.sum()
-    distance = (derived.points - paper.points).norm(dim=-1)[both]
-    # A patch from either grid lies within millimetres of the other's (the grid's spacing on
-    # the table is centimetres); edges of objects differ by resampling.
-    assert distance.median() < 0.005
-    shifted = (derived.points[1:] - paper.points[:-1]).norm(dim=-1)[both[1:] & both[:-1]]
-    assert shifted.median() > 5 * distance.median()
+    paper = budget_model().processor.history_view(camera)
+    assert paper.pixels.shape == (3, 112, 112)
+    current, shared = proc.frame_views(camera)
+    for view in (proc.history_view(camera), shared):
+        assert torch.equal(view.points, paper.points)
+        assert torch.equal(view.point_mask, paper.point_mask)
+        assert torch.equal(view.pixels, proc.view(camera, cfg.current_size).pixels)
+    assert shared.pixels is current.pixels  # one image for both, not a second resize
+    assert torch.equal(current.points, proc.view(camera, cfg.current_size).points)
 
 
 def test_pooled_tokens_are_block_means_and_each_keeps_its_own_3d_cue(episode):
@@ -273,7 +270,7 @@ def test_observed_frames_get_the_same_derived_features(episode):
 
 def test_training_samples_feed_the_model_as_the_policy_does(tmp_path):
     store = EpisodeStore(tmp_path / "store", create=True)
-    store.write("ep", make_episode(steps=8, views=("agentview",)))
+    store.write("ep", make_episode(steps=6, views=("agentview",)))
     model = budget_model(history_from_current=True, history_pool=2)
     dataset = EpisodeDataset(store, model.processor)
     policy = FourDVLAPolicy(model)

@@ -265,39 +265,38 @@ class FourDVLAProcessor:
         random crop) or, by default, to the centre box of ``config.crop_area``; K follows the crop
         and the resize, so the patch points stay in the robot base frame."""
         rgb, depth, K = self._resized(camera, size, box)
-        points, mask = self._points(camera, depth, K, self.config.patch_size)
-        return ViewInputs(points=points, point_mask=mask, pixels=self._pixels(rgb))
+        points, mask = patch_points(
+            torch.from_numpy(np.ascontiguousarray(depth)),
+            torch.as_tensor(K),
+            torch.as_tensor(camera["cam_to_base"]),
+            self.config.patch_size,
+            self.config.min_valid_fraction,
+        )
+        return ViewInputs(points=points.float(), point_mask=mask, pixels=self._pixels(rgb))
 
     def history_view(
         self, camera: dict, box: tuple[int, int, int, int] | None = None
     ) -> ViewInputs:
         """One camera as a history frame: its view at ``history_size``; with
-        ``history_from_current`` its pixels at ``current_size`` (the model encodes them there and
-        averages the features to the history grid) and the points of the history grid, from the
-        same resized depth in patches of ``patch_size x history_downscale`` pixels, each the area
-        of one patch at ``history_size``."""
-        cfg = self.config
-        if not cfg.history_from_current:
-            return self.view(camera, cfg.history_size, box)
-        rgb, depth, K = self._resized(camera, cfg.current_size, box)
-        points, mask = self._points(camera, depth, K, cfg.patch_size * cfg.history_downscale)
-        return ViewInputs(points=points, point_mask=mask, pixels=self._pixels(rgb))
+        ``history_from_current`` the pixels at ``current_size`` instead (the model encodes them
+        there and averages the features to the history grid), the points still those of
+        ``history_size``, so only the features differ from the paper's history frame."""
+        view = self.view(camera, self.config.history_size, box)
+        if self.config.history_from_current:
+            view.pixels = self._pixels(self._resized(camera, self.config.current_size, box)[0])
+        return view
 
     def frame_views(
         self, camera: dict, box: tuple[int, int, int, int] | None = None
     ) -> tuple[ViewInputs, ViewInputs]:
-        """One camera now and as history: (``view`` at ``current_size``, ``history_view``).
-        With ``history_from_current`` both come from one crop and resize and share the pixels."""
+        """One camera now and as history: (``view`` at ``current_size``, ``history_view``); with
+        ``history_from_current`` the history view shares the current view's pixels."""
         cfg = self.config
+        current = self.view(camera, cfg.current_size, box)
         if not cfg.history_from_current:
-            return self.view(camera, cfg.current_size, box), self.history_view(camera, box)
-        rgb, depth, K = self._resized(camera, cfg.current_size, box)
-        pixels = self._pixels(rgb)
-        views = []
-        for patch in (cfg.patch_size, cfg.patch_size * cfg.history_downscale):
-            points, mask = self._points(camera, depth, K, patch)
-            views.append(ViewInputs(points=points, point_mask=mask, pixels=pixels))
-        return views[0], views[1]
+            return current, self.history_view(camera, box)
+        history = self.view(camera, cfg.history_size, box)
+        return current, ViewInputs(history.points, history.point_mask, pixels=current.pixels)
 
     def _resized(self, camera: dict, size: tuple[int, int], box) -> tuple:
         """(rgb, depth, K) of ``camera`` cropped to ``box`` (default: the centre box of
@@ -308,17 +307,8 @@ class FourDVLAProcessor:
             rgb, depth, K = crop_rgbd(rgb, depth, K, *box)
         return resize_rgbd(rgb, depth, K, size)
 
-    def _points(self, camera: dict, depth, K, patch: int) -> tuple[torch.Tensor, torch.Tensor]:
-        points, mask = patch_points(
-            torch.from_numpy(np.ascontiguousarray(depth)),
-            torch.as_tensor(K),
-            torch.as_tensor(camera["cam_to_base"]),
-            patch,
-            self.config.min_valid_fraction,
-        )
-        return points.float(), mask
-
     def _pixels(self, rgb) -> torch.Tensor:
+        """(H, W, 3) uint8 -> (3, H, W) float32, ImageNet-normalised."""
         pixels = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0
         return (pixels - self._mean) / self._std
 
