@@ -15,7 +15,7 @@ from fourdvla.cli import main
 from fourdvla.cli.train import parse_command
 from fourdvla.data.store import EpisodeStore
 from fourdvla.experiments.common import Recording, Training
-from fourdvla.experiments.history import ARMS, HistoryProtocol
+from fourdvla.experiments.history import ARMS, BUDGET_ARMS, HistoryProtocol
 from fourdvla.sim.cameras import view_name
 from fourdvla.train import get_recipe
 from fourdvla.train.plan import (
@@ -219,6 +219,8 @@ ARM_FIELDS = {
     "model.head=autoregressive": {"head": "autoregressive"},
     "model.head=diffusion": {"head": "diffusion"},
     "model.proprio=true": {"proprio": True},
+    "model.history_from_current=true": {"history_from_current": True},
+    "model.history_pool=2": {"history_pool": 2},
 }
 
 
@@ -226,7 +228,7 @@ def test_the_experiments_override_strings_give_the_same_recipes():
     base = get_recipe("demo-cpu")
     protocol = HistoryProtocol()
     t = protocol.training
-    for arm in ARMS:
+    for arm in ARMS + BUDGET_ARMS:
         model = {**base.model, "views": protocol.recording.cameras}
         for assignment in arm.overrides:
             model.update(ARM_FIELDS[assignment])

@@ -1,6 +1,7 @@
 """The spatial experiments end to end in their quick form: record, train both arms, evaluate
 closed loop, results per run, summary, table and plot; a second run skips what is done."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -13,7 +14,15 @@ pytest.importorskip("libero.libero", reason="needs the sim extra")
 
 from fourdvla.cli import main
 from fourdvla.experiments import ChaosProtocol, MVBenchProtocol, run_chaos, run_mvbench
-from fourdvla.experiments.common import ResultsFolder, interval, pooled, seeds_to_run
+from fourdvla.experiments.common import (
+    ResultsFolder,
+    interval,
+    pooled,
+    protocol_id,
+    seeds_to_run,
+)
+from fourdvla.experiments.history import HistoryProtocol
+from fourdvla.model import FourDVLAConfig
 
 
 @pytest.fixture(scope="module")
@@ -143,3 +152,18 @@ def test_history_quick_runs_each_arm_and_tests_the_history_models_without_histor
     table = (results / "table.md").read_text()
     assert "| sampler (k = 3, n = 10) | single |" in table and "| 73.8 |" in table
     assert (results / "history.png").stat().st_size > 0
+
+
+def test_the_budget_experiment_is_the_history_one_with_other_arms():
+    """Only the arms differ, so the budget's mbs run is the history experiment's own (one run
+    folder, trained and evaluated once), and every option builds a valid tiny model."""
+    history, budget = HistoryProtocol(), HistoryProtocol.budget()
+    assert dataclasses.replace(budget, arms=history.arms, seeded=history.seeded) == history
+    assert protocol_id(budget) != protocol_id(history)  # results kept apart
+    mbs = next(a for a in history.arms if a.name == "mbs")
+    assert budget.recipe(budget.arms[0], 1) == history.recipe(mbs, 1)
+    for arm in budget.arms[1:]:
+        recipe = budget.recipe(arm, 0)
+        config = FourDVLAConfig.from_preset(recipe.preset, **recipe.model)
+        tokens = config.tokens_per_history_frame()
+        assert tokens == (1 if config.history_pool == 2 else 4), arm.name

@@ -42,11 +42,18 @@ def experiment_command(args: argparse.Namespace) -> int:
         "chaos": (ChaosProtocol, run_chaos, chaos.report),
         "mvbench": (MVBenchProtocol, run_mvbench, mvbench.report),
         "history": (HistoryProtocol, run_history, history.report),
+        "history-budget": (HistoryProtocol, run_history, history.report),
     }[args.name]
-    protocol = protocol_type.quick() if args.quick else protocol_type()
+    if args.quick:
+        protocol = protocol_type.quick()
+    elif args.name == "history-budget":
+        protocol = HistoryProtocol.budget()
+    else:
+        protocol = protocol_type()
     quick = "-quick" if args.quick else ""
     results = args.results or f"benchmarks/results/{args.name}{quick}"
-    store = "history" if args.name == "history" else "spatial"  # chaos and mvbench share data
+    # chaos and mvbench share their data, as the two history experiments do theirs
+    store = "history" if args.name.startswith("history") else "spatial"
     out = args.out or f"outputs/experiments/{store}{quick}"
     if args.report:
         summary = report(protocol, results)

@@ -75,6 +75,18 @@ ARMS = (
     Arm("diffusion", "action head", ("model.head=diffusion",), 27.0),
     Arm("proprio", "proprioception", ("model.proprio=true",), 16.4),
 )
+# ``fourdvla experiment history-budget`` (issue 18's options): the paper's history token budget
+# against cheaper ones. At the tiny model's sizes (current 112, history 56 pixels) a history frame
+# has 2 x 2 tokens and history_pool=2 leaves one, the same factor of 4 as 64 -> 16 tokens on the
+# 1B architecture at 224. The mbs arm is the history experiment's own (the same recipe and run
+# folder), so its training and evaluation are shared, not repeated.
+BUDGET_GROUP = "history budget (MBS, k = 3, n = 10)"
+BUDGET_ARMS = (
+    Arm("mbs", BUDGET_GROUP),
+    Arm("derived", BUDGET_GROUP, ("model.history_from_current=true",)),
+    Arm("pool2", BUDGET_GROUP, ("model.history_pool=2",)),
+    Arm("derived_pool2", BUDGET_GROUP, ("model.history_from_current=true", "model.history_pool=2")),
+)
 # Where the base arm (mbs) is also a row of a group: the concat code, the MLP head, n = 10, k = 3.
 BASE_ROWS = {
     "window n (MBS, k = 3)": None,
@@ -130,6 +142,13 @@ class HistoryProtocol:
         names = [a.name for a in self.arms]
         if len(set(names)) != len(names) or not set(self.seeded) <= set(names):
             raise ValueError("arms: need distinct names, and seeded arms among them")
+
+    @classmethod
+    def budget(cls) -> HistoryProtocol:
+        """The history token budget's options against the paper's (``BUDGET_ARMS``), on the
+        history experiment's data, training and test; the cheapest (derived_pool2) is seeded
+        with mbs, as the claim that it costs no success rests on that pair."""
+        return cls(arms=BUDGET_ARMS, seeded=("mbs", "derived_pool2"))
 
     @classmethod
     def quick(cls) -> HistoryProtocol:
