@@ -26,6 +26,7 @@ from helpers import SMALL, randomise_spatial_embedding, small_model
 from huggingface_hub import ModelCard, constants
 from transformers import InternVLConfig, InternVLForConditionalGeneration
 
+from fourdvla.cli import main
 from fourdvla.model import BACKBONES, FourDVLA, FourDVLAProcessor
 from fourdvla.model.hub import resolve_checkpoint
 from fourdvla.model.tokenizer import build_offline_tokenizer
@@ -474,3 +475,18 @@ def test_push_to_hub_on_a_branch(hub_api):
     assert hub_api["branches"] == [(REPO, "dev")]
     assert [c["revision"] for c in hub_api["commits"]] == ["dev"]
     assert hub_api["unknown"] == []
+
+
+@pytest.mark.parametrize("command", ["serve", "eval"])
+def test_serve_and_eval_take_a_revision(offline_cache, tmp_path, capsys, command):
+    """--revision reaches the Hub lookup: a tag the cache lacks is named in the error, before
+    any server or simulator starts."""
+    saved_model(tmp_path / "a")
+    cache_snapshot(offline_cache, REPO, tmp_path / "a", COMMIT_A, refs=("v1",))
+    argv = ["eval", "libero", REPO, "--out", str(tmp_path / "out")] if command == "eval" else []
+    argv = argv or ["serve", REPO, "--port", "0"]
+    assert main([*argv, "--revision", "v2"]) == 2
+    assert "revision 'v2'" in capsys.readouterr().err
+    if command == "serve":  # and a local folder refuses one
+        assert main(["serve", str(tmp_path / "a"), "--revision", "v1"]) == 2
+        assert "is for a Hub repository" in capsys.readouterr().err

@@ -36,7 +36,7 @@ def _evaluate(args: argparse.Namespace) -> dict:
     # A Hub repository id becomes its cached snapshot here, once: the workers load that folder
     # and the settings hash its weights.
     settings = EvalSettings(
-        resolve_checkpoint(args.checkpoint) if args.checkpoint else "",
+        resolve_checkpoint(args.checkpoint, revision=args.revision) if args.checkpoint else "",
         args.out,
         height=args.size,
         width=args.size,

@@ -200,6 +200,11 @@ def add_eval(commands) -> None:
         help="ws://host:port of a fourdvla serve running the model, instead of a checkpoint: "
         "the simulator runs here",
     )
+    ev.add_argument(
+        "--revision",
+        help="the Hub repository's branch, tag or commit when the checkpoint is a repository id "
+        "(default main)",
+    )
     ev.add_argument("--out", required=True, help="results folder (resumes if it has results)")
     ev.add_argument("--suite", default="libero_spatial")
     ev.add_argument("--tasks", default="", help="task indices (default: all)")
@@ -304,6 +309,11 @@ def add_serve(commands) -> None:
         allow_abbrev=False,  # else --api-key would pass as --api-key-file's abbreviation
     )
     sv.add_argument("checkpoint", help="a from_pretrained folder or a Hub repository id")
+    sv.add_argument(
+        "--revision",
+        help="the Hub repository's branch, tag or commit when the checkpoint is a repository id "
+        "(default main)",
+    )
     sv.add_argument("--host", default="127.0.0.1")
     sv.add_argument("--port", type=int, default=8000)
     sv.add_argument(

@@ -42,8 +42,11 @@ def serve_command(args: argparse.Namespace) -> int:
     # The file is checked before the model loads (minutes for a large one), its camera names
     # against the model's views once it has.
     calibration = load_calibration(args.cameras) if args.cameras else None
-    folder = resolve_checkpoint(args.checkpoint)  # a Hub id: its cached snapshot
+    # A Hub id: its cached snapshot at --revision.
+    folder = resolve_checkpoint(args.checkpoint, revision=args.revision)
     about = {"checkpoint": args.checkpoint}
+    if args.revision:
+        about["revision"] = args.revision
     if (folder / "model.safetensors").exists():  # named in the metadata (remote evaluation)
         about["checkpoint_sha256"] = checkpoint_hash(folder)
     recorder = None
