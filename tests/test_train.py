@@ -294,3 +294,23 @@ def test_a_recipe_trains_on_a_view_pool_under_chaos(tmp_path):
     assert not np.allclose(stats["stats"]["q01"][:3], np.quantile(raw, 0.01, axis=0)[:3])
     with pytest.raises(ValueError, match="chaos_rotation_deg"):
         recipe.override(["chaos_rotation_deg=200"])
+
+
+def test_the_model_card_states_the_datas_action_conventions(tmp_path):
+    """action_rotation and action_units come from the episodes' metadata where every episode
+    records the same; a disagreement leaves the fact unrecorded rather than guessed."""
+    store = EpisodeStore(tmp_path / "store", create=True)
+    for i, units in enumerate(["LIBERO OSC_POSE controller units", "metres"]):
+        episode = make_episode(steps=12, seed=i, views=("agentview",))
+        episode.metadata.update(action_rotation="rotvec", action_units=units)
+        store.write(f"ep{i}", episode)
+    recipe = get_recipe("demo-cpu").override([*FAST, "max_steps=3"])
+    train(recipe, store.root, tmp_path / "run", progress=False)
+    run = tmp_path / "run"
+    for card in (
+        run / "model" / "README.md",
+        run / "checkpoints" / "step_0000003" / "model" / "README.md",
+    ):
+        text = card.read_text()
+        assert "`rotvec`" in text
+        assert "not recorded in this checkpoint: the training data's `action_units`" in text

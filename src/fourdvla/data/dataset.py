@@ -91,6 +91,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         self._readers: OrderedDict[str, EpisodeReader] = OrderedDict()
         self.skipped: list[tuple[str, str]] = []
         self.episodes: list[str] = []
+        self._metadata: dict[str, dict] = {}
         for name in episodes if episodes is not None else self.store.names():
             reason = self._check(name)
             if reason:
@@ -141,7 +142,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
             return f"no camera {missing}"
         try:
             with EpisodeReader(self.store.path(name)) as reader:  # validates lengths and fields
-                rotation = reader.metadata.get("action_rotation")
+                metadata = reader.metadata
                 state = reader.proprio() if self.needs.proprio else None
         except EpisodeError as exc:
             return str(exc)
@@ -149,8 +150,9 @@ class EpisodeDataset(torch.utils.data.Dataset):
         if self.needs.proprio and (state is None or state.shape[1] != dim):
             found = "none" if state is None else f"{state.shape[1]} values"
             return f"the model reads a state of {dim} values (proprio_dim), the episode has {found}"
-        if self.chaos is not None and rotation is None:
+        if self.chaos is not None and metadata.get("action_rotation") is None:
             return "chaos needs the episode's action_rotation (metadata), which it lacks"
+        self._metadata[name] = metadata
         return None
 
     def __len__(self) -> int:
@@ -194,6 +196,11 @@ class EpisodeDataset(torch.utils.data.Dataset):
         """Camera ``view`` of source (name, camera) at step t, in the source's chaos frame."""
         frame = self._reader(name).frame(view, t)
         return self.chaos.camera(name, camera, frame) if self.chaos is not None else frame
+
+    def metadata(self, name: str) -> dict:
+        """Episode ``name``'s metadata (its source, units and rotation format, ...), as read when
+        the dataset checked it: no file stays open in the process that forks the workers."""
+        return self._metadata[name]
 
     def _reader(self, name: str) -> EpisodeReader:
         # Opened lazily, so each DataLoader worker holds its own file handles.

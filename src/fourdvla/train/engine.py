@@ -54,13 +54,15 @@ def sharded_units(model: torch.nn.Module) -> str:
     return ", ".join(f"{name} x{count}" for name, count in sorted(names.items()))
 
 
-def export_model(accelerator, model: torch.nn.Module, unwrapped: FourDVLA, directory) -> None:
+def export_model(
+    accelerator, model: torch.nn.Module, unwrapped: FourDVLA, directory, **card_facts
+) -> None:
     """Write the from_pretrained folder of ``model`` (as accelerate prepared it) to
-    ``directory``. Every process must call it: under FSDP and ZeRO-3 gathering the full state
-    dict is a collective; the main process writes it."""
+    ``directory``, ``card_facts`` to its model card. Every process must call it: under FSDP and
+    ZeRO-3 gathering the full state dict is a collective; the main process writes it."""
     state = accelerator.get_state_dict(model)
     if accelerator.is_main_process:
-        _on_weights(unwrapped, state).save_pretrained(directory)
+        _on_weights(unwrapped, state).save_pretrained(directory, **card_facts)
 
 
 def _on_weights(model: FourDVLA, state: dict) -> FourDVLA:

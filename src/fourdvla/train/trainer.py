@@ -185,6 +185,20 @@ def _loader(recipe: Recipe, data, model: FourDVLA, accelerator, micro_batch: int
     return dataset, loader, False
 
 
+def action_conventions(dataset) -> dict:
+    """What the model card states of the actions (``action_units``, ``action_rotation``): the
+    training episodes' own metadata, where every episode records the same value. A sharded
+    conversion's stream is not opened for it (the card then says they were not recorded)."""
+    if not isinstance(dataset, EpisodeDataset):
+        return {}
+    facts = {}
+    for key in ("action_units", "action_rotation"):
+        values = {dataset.metadata(name).get(key) for name in dataset.episodes}
+        if len(values) == 1 and None not in values:
+            facts[key] = values.pop()
+    return facts
+
+
 @dataclass
 class _Run:
     """One training run's moving parts and position (step, epoch, batch in the epoch)."""
@@ -200,6 +214,7 @@ class _Run:
     loader: torch.utils.data.DataLoader
     streaming: bool
     total_steps: int
+    card_facts: dict  # the data's action conventions, for the model card
     step: int = 0
     epoch: int = 0
     skip: int = 0  # optimizer steps of the epoch a resumed run has already done
@@ -238,7 +253,7 @@ class _Run:
             tmp.mkdir(parents=True)
         accelerator.wait_for_everyone()
         accelerator.save_state(str(tmp))
-        export_model(accelerator, self.model, self.unwrapped, tmp / "model")
+        export_model(accelerator, self.model, self.unwrapped, tmp / "model", **self.card_facts)
         accelerator.wait_for_everyone()  # every process's state files written before the sync
         if accelerator.is_main_process:
             state = {
@@ -399,6 +414,7 @@ def _prepare(recipe: Recipe, data, out: Path, accelerator) -> _Run:
         loader=loader,
         streaming=streaming,
         total_steps=total_steps,
+        card_facts=action_conventions(dataset),
     )
 
 
@@ -465,7 +481,7 @@ def train(
     tmp = out / ".tmp_model"
     if accelerator.is_main_process:
         shutil.rmtree(tmp, ignore_errors=True)
-    export_model(accelerator, run.model, run.unwrapped, tmp)
+    export_model(accelerator, run.model, run.unwrapped, tmp, **run.card_facts)
     if accelerator.is_main_process:
         replace_dir(tmp, out / "model")
         metrics.close()
