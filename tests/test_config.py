@@ -282,6 +282,9 @@ def test_the_plan_counts_the_built_models_parameters():
     # The vision tower's: each current view's and history frame's patches and class token.
     current, history = (112 // 14) ** 2 + 1, (56 // 14) ** 2 + 1
     assert measured.vision_tokens == current + (model.config.num_frames - 1) * history
+    # history_from_current: training encodes the history frames at the current size.
+    derived = measure(recipe.override(["model.history_from_current=true"]))
+    assert derived.vision_tokens == current * model.config.num_frames
 
 
 def _measured(trainable: int) -> Measured:

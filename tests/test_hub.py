@@ -32,6 +32,7 @@ from fourdvla.model.hub import resolve_checkpoint
 from fourdvla.model.tokenizer import build_offline_tokenizer
 from fourdvla.normalize import ActionNormalizer, ActionStatistics
 from fourdvla.policy import FourDVLAPolicy
+from fourdvla.train.plan import measure
 from fourdvla.train.recipes import get_recipe
 from fourdvla.train.trainer import build_model
 
@@ -229,11 +230,14 @@ def test_a_recipe_starts_from_an_internvl_repo_id(offline_cache, tmp_path):
     reference = tiny_internvl(tmp_path / "internvl")
     cache_snapshot(offline_cache, INTERNVL, tmp_path / "internvl", COMMIT_A)
 
-    model = build_model(dataclasses.replace(get_recipe("demo-cpu"), init_from=INTERNVL))
+    recipe = dataclasses.replace(get_recipe("demo-cpu"), init_from=INTERNVL)
+    model = build_model(recipe)
     assert model.config.backbone == INTERNVL
     expected = reference.model.language_model.state_dict()
     for name, tensor in model.vlm.language_model.state_dict().items():
         assert torch.equal(tensor, expected[name]), name
+    # The memory plan reads the same repository's config from the cache.
+    assert measure(recipe).parameters == sum(p.numel() for p in model.parameters())
 
 
 # ---------------------------------------------------------------------------------- the card

@@ -29,11 +29,11 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 
 from fourdvla.model import FourDVLA, FourDVLAConfig
+from fourdvla.model.hub import resolve_checkpoint
 from fourdvla.model.processor import FourDVLAProcessor
 from fourdvla.model.tokenizer import build_offline_tokenizer
 from fourdvla.train.recipes import Recipe
@@ -108,10 +108,11 @@ class Measured:
 
 def model_config(recipe: Recipe) -> FourDVLAConfig:
     """The recipe's model config: the preset's, or the ``init_from`` checkpoint's (its
-    config.json only), with the recipe's model fields."""
+    config.json only: a local folder, or a Hub repository's cached snapshot), with the recipe's
+    model fields."""
     if not recipe.init_from:
         return recipe.model_config()
-    stored = json.loads((Path(recipe.init_from) / "config.json").read_text())
+    stored = json.loads((resolve_checkpoint(recipe.init_from) / "config.json").read_text())
     if "internvl" in stored:  # a fourdvla checkpoint
         return FourDVLAConfig.from_dict(stored).replace(**recipe.model)
     return FourDVLAConfig(internvl=stored, backbone=recipe.init_from, **recipe.model)
@@ -159,7 +160,9 @@ def measure(recipe: Recipe) -> Measured:
     prompt = model.processor.prompt_ids(INSTRUCTION, history)
     image_slots = int((prompt == model.processor.image_token_id).sum())
     patch = cfg.patch_size
-    sizes = [needs.current_size] * len(needs.views) + [needs.history_size] * history
+    # history_from_current trains on history frames encoded at the current size, then pooled.
+    history_size = needs.current_size if cfg.history_from_current else needs.history_size
+    sizes = [needs.current_size] * len(needs.views) + [history_size] * history
     return Measured(
         parameters=sum(p.numel() for p in model.parameters()),
         trainable=sum(p.numel() for p in model.parameters() if p.requires_grad),
