@@ -154,6 +154,13 @@ def test_recipe_changes_name_each_field():
         "batch_size 32 (now 8)",
     ]
     assert recipe_changes(json.loads(json.dumps(base.to_dict())), base) == []
+    # A run started before a field existed: absent at its default is the same run, not else.
+    older = json.loads(json.dumps(base.to_dict()))
+    del older["gradient_checkpointing"]
+    assert recipe_changes(older, base) == []
+    assert recipe_changes(older, dataclasses.replace(base, gradient_checkpointing=True)) == [
+        "gradient_checkpointing unset (now True)"
+    ]
 
 
 def test_bad_values_are_clear_errors(tmp_path, capsys):

@@ -303,9 +303,25 @@ UNSET = _Unset()
 
 def recipe_changes(stored: dict, recipe: Recipe) -> list[str]:
     """What differs between a stored recipe (``recipe.json``) and ``recipe``, field by field in
-    the recipe's order (``model.<field>`` for the model's): ``"batch_size 32 (now 8)"``."""
+    the recipe's order (``model.<field>`` for the model's): ``"batch_size 32 (now 8)"``.
+
+    A field the stored recipe lacks is no change while ``recipe`` keeps its default: it was
+    added to ``Recipe`` after that run started, and its default is what the run did."""
     now = json.loads(json.dumps(recipe.to_dict()))  # tuples as JSON lists, like the file
-    return _differences(stored, now)
+    defaults = json.loads(json.dumps(_field_defaults()))
+    added = [k for k in now if k not in stored and k in defaults and now[k] == defaults[k]]
+    return _differences(stored, {k: v for k, v in now.items() if k not in added})
+
+
+def _field_defaults() -> dict:
+    """Recipe's fields that have a default, with it."""
+    defaults = {}
+    for f in fields(Recipe):
+        if f.default is not dataclasses.MISSING:
+            defaults[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            defaults[f.name] = f.default_factory()
+    return defaults
 
 
 def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
