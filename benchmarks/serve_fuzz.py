@@ -22,6 +22,7 @@ victim errors, the victim's p99 under attack against its quiet p99, and the serv
 (VmHWM). The server is ``fourdvla serve`` (its defaults) in its own process, the tiny model.
 
     python benchmarks/serve_fuzz.py --out benchmarks/results/serve_fuzz.json
+    python benchmarks/serve_fuzz.py --server-cpus 0 --harness-cpus 1   # attackers off its CPU
 """
 
 from __future__ import annotations
@@ -333,8 +334,19 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=90, help="the attack phase")
     parser.add_argument("--flood-seconds", type=float, default=20)
     parser.add_argument("--examples", type=int, default=400, help="hypothesis, per protocol")
+    parser.add_argument(
+        "--server-cpus",
+        help="comma-separated CPUs the server runs on (its torch threads as many); with "
+        "--harness-cpus, separates the attackers' own CPU from the server's",
+    )
+    parser.add_argument("--harness-cpus", help="comma-separated CPUs of this process's threads")
+    parser.add_argument(
+        "--transport-nice", type=int, default=10, help="the server's --transport-nice"
+    )
     parser.add_argument("--out")
     args = parser.parse_args()
+    if args.harness_cpus:  # before any thread starts: new threads inherit the main one's
+        os.sched_setaffinity(0, cpus(args.harness_cpus))
     # The attackers' own sockets are cut by the server on purpose; their client logs are noise.
     logging.getLogger("websockets").setLevel(logging.CRITICAL)
 
@@ -347,10 +359,20 @@ def main() -> None:
         checkpoint = str(Path(tmp) / "tiny")
         FourDVLA.from_preset("tiny", views=("agentview",)).save_pretrained(checkpoint)
         port = free_port()
+        env, pin = dict(os.environ), None
+        if args.server_cpus:
+            server_cpus = cpus(args.server_cpus)
+            env["OMP_NUM_THREADS"] = str(len(server_cpus))
+            pin = lambda: os.sched_setaffinity(0, server_cpus)  # noqa: E731 (in the child)
         server = subprocess.Popen(
-            [sys.executable, "-m", "fourdvla.cli", "serve", checkpoint, "--port", str(port)],
+            [
+                *(sys.executable, "-m", "fourdvla.cli", "serve", checkpoint),
+                *("--port", str(port), "--transport-nice", str(args.transport_nice)),
+            ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
+            env=env,
+            preexec_fn=pin,
         )
         try:
             report = run(server, port, stream, args)
@@ -362,6 +384,10 @@ def main() -> None:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps({"args": vars(args), **report}, indent=2))
         print(f"wrote {args.out}")
+
+
+def cpus(text: str) -> set[int]:
+    return {int(c) for c in text.split(",")}
 
 
 def run(server: subprocess.Popen, port: int, stream: list[dict], args) -> dict:

@@ -3,6 +3,7 @@ each test makes the attack on loopback and checks that it is refused or containe
 the other robots never notice."""
 
 import asyncio
+import os
 import socket
 import subprocess
 import sys
@@ -10,6 +11,7 @@ import threading
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import httpx
 import json_numpy
@@ -485,8 +487,22 @@ def test_a_client_that_hangs_up_leaves_no_trace(model, stream, expected):
 # 9. Shutdown.
 
 
+def thread_niceness(pid: int) -> dict[int, int]:
+    """Each thread's nice value, from /proc (field 19 of its stat line)."""
+    niceness = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        niceness[int(task.name)] = int(fields[16])
+    return niceness
+
+
 def test_sigterm_answers_the_steps_in_flight(model, stream, expected, tmp_path):
+    """(One served process for two checks: also that its network threads run at lower priority,
+    and that the setting is checked.)"""
     import signal
+
+    with pytest.raises(ValueError, match="transport_nice"):
+        ServeConfig(transport_nice=20)
 
     model.save_pretrained(tmp_path / "ckpt")
     port = free_port()
@@ -501,6 +517,11 @@ def test_sigterm_answers_the_steps_in_flight(model, stream, expected, tmp_path):
     try:
         client = PolicyClient(port=port, retries=60, retry_wait=0.5, timeout=30)
         client.infer(stream[0])
+        # The network threads run --transport-nice (10) levels below the model's main thread.
+        base = os.getpriority(os.PRIO_PROCESS, 0)
+        nice = thread_niceness(process.pid)
+        assert nice[process.pid] == base
+        assert min(19, base + 10) in set(nice.values()) - {base}
         got = {}
 
         def step():

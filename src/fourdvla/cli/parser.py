@@ -333,6 +333,12 @@ def add_serve(commands) -> None:
     sv.add_argument("--ws-idle-timeout", type=float, default=300.0, help="seconds")
     sv.add_argument("--shutdown-grace", type=float, default=10.0, help="seconds, on SIGTERM")
     sv.add_argument(
+        "--transport-nice",
+        type=int,
+        default=10,
+        help="nice levels the network threads run below the model's (0-19; 0: the same)",
+    )
+    sv.add_argument(
         "--allowed-origins",
         default="",
         help="comma-separated browser origins allowed (default: none; requests without an "

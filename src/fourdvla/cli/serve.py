@@ -34,6 +34,7 @@ def serve_command(args: argparse.Namespace) -> int:
         request_timeout_s=args.request_timeout,
         ws_idle_s=args.ws_idle_timeout,
         shutdown_grace_s=args.shutdown_grace,
+        transport_nice=args.transport_nice,
         allowed_origins=tuple(o.strip() for o in args.allowed_origins.split(",") if o.strip()),
         tls_certfile=args.tls_certfile,
         tls_keyfile=args.tls_keyfile,

@@ -44,6 +44,11 @@ class ServeConfig:
             other request with an ``Origin`` header is refused (403), so a web page on the
             robot's computer cannot drive the robot.
         tls_certfile / tls_keyfile: serve https / wss (both or neither).
+        transport_nice: how much lower than the model's the scheduling priority of the network
+            side runs (the event loop and the threads it starts: receiving, decoding and
+            refusing requests), as ``nice`` counts it (0-19). When requests arrive faster than
+            they can be refused, the CPU still goes to the model first, so a flood of bad input
+            slows other robots' steps less.
     """
 
     host: str = "127.0.0.1"
@@ -67,6 +72,7 @@ class ServeConfig:
     allowed_origins: tuple[str, ...] = ()
     tls_certfile: str | None = None
     tls_keyfile: str | None = None
+    transport_nice: int = 10
 
     def __post_init__(self):
         if self.host not in LOCAL_HOSTS and not self.api_key:
@@ -89,6 +95,8 @@ class ServeConfig:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
         if self.session_idle_s < 0 or self.shutdown_grace_s < 0:
             raise ValueError("session_idle_s and shutdown_grace_s must be >= 0")
+        if not 0 <= self.transport_nice <= 19:
+            raise ValueError(f"transport_nice: must be in 0..19, got {self.transport_nice}")
         if (self.tls_certfile is None) != (self.tls_keyfile is None):
             raise ValueError("tls_certfile and tls_keyfile: give both or neither")
 

@@ -38,6 +38,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import signal
 import threading
 from collections.abc import Callable
@@ -326,6 +327,19 @@ async def _act(observation: dict, session, stream, batcher: Batcher) -> dict:
         return await stream.answer(policy, observation, batcher, anonymous=session is None)
 
 
+def lower_priority(increment: int) -> None:
+    """Lower the calling thread's scheduling priority by ``increment`` nice levels (Linux
+    schedules each thread on its own; the threads it starts inherit the value). Elsewhere, or
+    where the system refuses, the priority stays as it was."""
+    if increment <= 0 or not hasattr(os, "setpriority"):
+        return
+    tid = threading.get_native_id()
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+    except OSError as exc:
+        log.warning("transport_nice: the priority was left as it was (%s)", exc)
+
+
 def serve(
     load_model: Callable[[], object],
     config: ServeConfig,
@@ -348,7 +362,12 @@ def serve(
     app = create_app(model, config, executor, adapter, recorder, about)
     batcher = app.state.batcher
     server = uvicorn.Server(uvicorn_config(app, config, timeout_graceful_shutdown=2))
-    http = threading.Thread(target=server.run, name="fourdvla-http", daemon=True)
+
+    def run_transport():
+        lower_priority(config.transport_nice)  # inherited by the threads the loop starts
+        server.run()
+
+    http = threading.Thread(target=run_transport, name="fourdvla-http", daemon=True)
 
     async def drain():
         batcher.closing = True
