@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Every experiment in the background, resumable, one seed at a time, so a cut-off session leaves
-# whole seeds: the history-budget options' seed 0 (issue 18; its mbs run is the history
-# experiment's), the history experiment's seed 0 (every arm), then the spatial experiments' seeds
-# (chaos with the 3d models' test-time ablation, then MV-Bench; they share the recordings in
-# outputs/experiments/spatial), then the history experiments' other seeds. Finished runs are
+# whole seeds: the history-budget options, all seeds (issue 18; its mbs runs are the history
+# experiment's, so they serve both), the history experiment's seed 0 (every arm), then the
+# spatial experiments' seeds (chaos with the 3d models' test-time ablation, then MV-Bench; they
+# share the recordings in outputs/experiments/spatial), then the history experiment's other seeds. Finished runs are
 # skipped. Each finished run's JSON is committed as it lands (only the results folders), so an
 # interrupted experiment continues in a later session.
 set -uo pipefail
@@ -25,13 +25,12 @@ trap 'kill $committer 2>/dev/null' EXIT
 experiment() { .venv/bin/fourdvla experiment "$@" --workers 2 --ablate; }
 status=0
 {
-  experiment history-budget --seeds 0 &&
+  experiment history-budget &&
     experiment history --seeds 0 &&
     for seed in 0 1 2; do
       experiment chaos --seeds "$seed" && experiment mvbench --seeds "$seed" || exit $?
     done &&
-    experiment history --seeds 1,2 &&
-    experiment history-budget --seeds 1,2
+    experiment history --seeds 1,2
 } || status=$?
 commit_results
 exit $status
