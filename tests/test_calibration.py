@@ -3,16 +3,13 @@ cam_to_base (fixed and eye-in-hand) and missing depth, giving the in-process act
 
 import json
 import logging
-import socket
-import threading
-import time
 
 import numpy as np
 import pytest
-import uvicorn
 import yaml
 from helpers import randomise_spatial_embedding, small_model
 from scipy.spatial.transform import Rotation
+from served import Served
 
 from fourdvla.calibration import load_calibration, parse_calibration
 from fourdvla.cli import main
@@ -20,40 +17,8 @@ from fourdvla.client import PolicyClient
 from fourdvla.geometry import scale_intrinsics
 from fourdvla.policy import FourDVLAPolicy
 from fourdvla.serve.adapters import Native
-from fourdvla.serve.config import ServeConfig
-from fourdvla.serve.server import create_app
-from fourdvla.serve.transport import uvicorn_config
 
 EE_ROTATION = Rotation.from_euler("xyz", [np.pi, 0.0, 0.3])  # pointing down, turned about z
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Served:
-    """A real uvicorn server with the library's settings, in a thread."""
-
-    def __init__(self, model, adapter=None, recorder=None, **options):
-        self.config = ServeConfig(port=free_port(), **options)
-        self.app = create_app(model, self.config, adapter=adapter, recorder=recorder)
-        self.server = uvicorn.Server(uvicorn_config(self.app, self.config, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-        deadline = time.time() + 30
-        while not self.server.started:
-            assert time.time() < deadline
-            time.sleep(0.02)
-        self.url = f"http://127.0.0.1:{self.config.port}"
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.server.should_exit = True
-        self.thread.join(timeout=20)
 
 
 def ee_state(observation) -> np.ndarray:
@@ -99,7 +64,7 @@ def model():
 
 @pytest.fixture(scope="module")
 def server(model, episode):
-    with Served(model, Native(model, parse_calibration(cell(episode)))) as running:
+    with Served(model, adapter=Native(model, parse_calibration(cell(episode)))) as running:
         yield running
 
 

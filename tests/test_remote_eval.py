@@ -2,57 +2,27 @@
 the in-process policy, step for step, and the same eval_info.json."""
 
 import json
-import socket
-import threading
-import time
 
 import numpy as np
 import pytest
 
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
-import uvicorn
 from helpers import randomise_spatial_embedding, small_model
+from served import Served
 
 from fourdvla.cli import main
 from fourdvla.eval.remote import RemotePolicy
 from fourdvla.eval.rollout import EvalJob, run_episode
 from fourdvla.eval.runner import checkpoint_hash
 from fourdvla.policy import FourDVLAPolicy
-from fourdvla.serve.config import ServeConfig
-from fourdvla.serve.server import create_app
-from fourdvla.serve.transport import uvicorn_config
 from fourdvla.sim.env import LiberoEnv
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Served:
-    """``fourdvla serve``'s application for ``model`` (naming ``checkpoint``), in a thread."""
-
-    def __init__(self, model, checkpoint):
-        self.config = ServeConfig(port=free_port())
-        about = {"checkpoint": str(checkpoint), "checkpoint_sha256": checkpoint_hash(checkpoint)}
-        self.app = create_app(model, self.config, about=about)
-        self.server = uvicorn.Server(uvicorn_config(self.app, self.config, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-        deadline = time.time() + 30
-        while not self.server.started:
-            assert time.time() < deadline
-            time.sleep(0.02)
-        self.uri = f"ws://127.0.0.1:{self.config.port}"
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.server.should_exit = True
-        self.thread.join(timeout=20)
+def served_checkpoint(model, checkpoint) -> Served:
+    """``fourdvla serve``'s application for ``model``, naming ``checkpoint`` as its own."""
+    about = {"checkpoint": str(checkpoint), "checkpoint_sha256": checkpoint_hash(checkpoint)}
+    return Served(model, about=about)
 
 
 class Logged:
@@ -84,7 +54,7 @@ def test_in_process_and_through_the_server_act_alike(chunked):
     env = LiberoEnv("libero_spatial", 0, ("agentview",), height=64, width=64, hard_reset=False)
     job = EvalJob("libero_spatial", 0, 0, 0, (("agentview", "agentview"),))
     try:
-        with Served(model, checkpoint) as served:
+        with served_checkpoint(model, checkpoint) as served:
             # Chunks of 3 executed whole: a prediction, two frames observed, a prediction...
             local = Logged(FourDVLAPolicy(model, execute=3))
             remote = Logged(RemotePolicy(served.uri, execute=3))
@@ -103,7 +73,7 @@ def test_eval_libero_through_a_server_writes_the_same_report(chunked, tmp_path, 
     common = ["--tasks", "0", "--init-states", "0", "--seeds", "0", "--size", "48"]
     common += ["--max-steps", "3", "--soft-reset", "--workers", "1", "--execute", "3"]
     assert main(["eval", "libero", str(checkpoint), "--out", str(tmp_path / "local"), *common]) == 0
-    with Served(model, checkpoint) as served:
+    with served_checkpoint(model, checkpoint) as served:
         argv = ["eval", "libero", "--server", served.uri, "--out", str(tmp_path / "remote")]
         assert main([*argv, *common]) == 0
     local = json.loads((tmp_path / "local" / "eval_info.json").read_text())

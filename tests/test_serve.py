@@ -1,7 +1,6 @@
 """The policy server against real peers: openpi-client from PyPI, this project's client, HTTP."""
 
 import asyncio
-import socket
 import subprocess
 import sys
 import threading
@@ -12,56 +11,22 @@ import httpx
 import json_numpy
 import numpy as np
 import pytest
-import uvicorn
 from helpers import small_model
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from served import Served, free_port
 
 from fourdvla.client import PolicyClient
 from fourdvla.model import FourDVLA
 from fourdvla.policy import FourDVLAPolicy
 from fourdvla.serve import wire
-from fourdvla.serve.server import Batcher, ServeConfig, create_app
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from fourdvla.serve.server import Batcher, ServeConfig
 
 
 def open_session(url: str, **headers) -> str:
     reply = httpx.post(url + "/sessions", headers=headers)
     assert reply.status_code == 200, reply.text
     return reply.json()["session_id"]
-
-
-class Running:
-    """A real uvicorn server on a free loopback port, in a thread."""
-
-    def __init__(self, model, **options):
-        self.config = ServeConfig(port=free_port(), **options)
-        self.app = create_app(model, self.config)
-        self.server = uvicorn.Server(
-            uvicorn.Config(
-                self.app,
-                host="127.0.0.1",
-                port=self.config.port,
-                log_level="warning",
-                ws_max_size=self.config.max_message_bytes,
-            )
-        )
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-        deadline = time.time() + 30
-        while not self.server.started:
-            assert time.time() < deadline
-            time.sleep(0.02)
-        self.url = f"http://127.0.0.1:{self.config.port}"
-
-    def stop(self):
-        self.server.should_exit = True
-        self.thread.join(timeout=10)
 
 
 @pytest.fixture(scope="module")
@@ -71,9 +36,9 @@ def model():
 
 @pytest.fixture(scope="module")
 def server(model):
-    running = Running(model, max_message_bytes=4 << 20, max_image_side=512, max_wait_ms=20)
+    running = Served(model, max_message_bytes=4 << 20, max_image_side=512, max_wait_ms=20)
     yield running
-    running.stop()
+    running.close()
 
 
 @pytest.fixture(scope="module")
@@ -301,7 +266,7 @@ def test_model_failures_are_answered_and_the_server_carries_on(model, stream, mo
     is an error for the requests it hit at most; the batcher serves every later request."""
     reference = FourDVLAPolicy(model)
     expected = [reference.step(obs) for obs in stream]
-    running = Running(model, max_batch=2, max_wait_ms=300)
+    running = Served(model, max_batch=2, max_wait_ms=300)
     faults = {"encode": 0, "finish": 0, "batch": 0}
 
     def once(name, real, when=lambda *args: True):
@@ -355,11 +320,11 @@ def test_model_failures_are_answered_and_the_server_carries_on(model, stream, mo
         assert act(stream[2], "h").status_code == 200
         assert httpx.get(running.url + "/healthz").text == "OK"
     finally:
-        running.stop()
+        running.close()
 
 
 def test_healthz_reports_a_stopped_batcher(model, stream):
-    running = Running(model)
+    running = Served(model)
     try:
         client = PolicyClient(port=running.config.port, timeout=30)
         client.infer(stream[0])
@@ -374,7 +339,7 @@ def test_healthz_reports_a_stopped_batcher(model, stream):
         with pytest.raises(RuntimeError, match="batcher has stopped"):
             client.infer(stream[1])  # an error, not a robot waiting forever
     finally:
-        running.stop()
+        running.close()
 
 
 def test_client_gives_up_on_a_silent_server(stream):
@@ -417,7 +382,7 @@ def test_api_keys(model, stream):
 
     with pytest.raises(ValueError, match="API key"):
         ServeConfig(host="0.0.0.0")
-    secured = Running(model, api_key="s3cret")
+    secured = Served(model, api_key="s3cret")
     try:
         with pytest.raises(Exception):  # noqa: B017 - the handshake is refused (403)
             WebsocketClientPolicy(host="127.0.0.1", port=secured.config.port)
@@ -437,7 +402,7 @@ def test_api_keys(model, stream):
         )
         assert ok.status_code == 200
     finally:
-        secured.stop()
+        secured.close()
 
 
 arrays = st.builds(

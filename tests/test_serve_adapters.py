@@ -3,61 +3,26 @@ and OpenVLA's deploy.py convention (json-numpy over HTTP), against ``fourdvla se
 giving the in-process policy's actions on the same inputs."""
 
 import json
-import socket
-import threading
-import time
 
 import httpx
 import json_numpy
 import numpy as np
 import pytest
-import uvicorn
 from helpers import randomise_spatial_embedding, small_model
 from openpi_client import image_tools
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from scipy.spatial.transform import Rotation
+from served import Served
 
 from fourdvla.calibration import parse_calibration
 from fourdvla.geometry import resize_depth, resize_intrinsics
 from fourdvla.policy import FourDVLAPolicy
 from fourdvla.serve.adapters import make_adapter
-from fourdvla.serve.config import ServeConfig
-from fourdvla.serve.server import create_app
-from fourdvla.serve.transport import uvicorn_config
 from fourdvla.synthetic import synthetic_episode
 
 BASE_IN_WORLD = np.array([-0.66, 0.0, 0.912])  # LIBERO's robot0_base in the simulator's world
 EE_ROTATION = Rotation.from_euler("xyz", [np.pi, 0.0, 0.3])
 SIZE = 224  # the harness's resize_size
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Served:
-    """A real uvicorn server with the library's settings, in a thread."""
-
-    def __init__(self, model, adapter, recorder=None, **options):
-        self.config = ServeConfig(port=free_port(), **options)
-        self.app = create_app(model, self.config, adapter=adapter, recorder=recorder)
-        self.server = uvicorn.Server(uvicorn_config(self.app, self.config, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-        deadline = time.time() + 30
-        while not self.server.started:
-            assert time.time() < deadline
-            time.sleep(0.02)
-        self.url = f"http://127.0.0.1:{self.config.port}"
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.server.should_exit = True
-        self.thread.join(timeout=20)
 
 
 def ee_pose(observation) -> np.ndarray:
@@ -149,7 +114,7 @@ def test_openpi_libero_harness_unmodified(two_view_model, libero_like):
         harness_element(libero_like[0])["observation/image"][:, ::-1],
         image_tools.resize_with_pad(first, SIZE, SIZE),
     )
-    with Served(model, adapter) as served:
+    with Served(model, adapter=adapter) as served:
         client = WebsocketClientPolicy(host="127.0.0.1", port=served.config.port)  # no reset, ever
         assert client.get_server_metadata()["action_shape"] == [5, 7]
         reference = FourDVLAPolicy(model)
@@ -240,7 +205,7 @@ def test_openvla_deploy_client_unmodified(one_view_model, episode):
             "cameras": {"agentview": {**camera, "depth": np.zeros((height, width), np.float32)}},
         }
 
-    with Served(model, make_adapter("openvla", model, calibration)) as served:
+    with Served(model, adapter=make_adapter("openvla", model, calibration)) as served:
         url = served.url + "/act"
         # OpenVLA's deploy client: requests.post(url, json={...}) with json_numpy.patch(),
         # i.e. a json-numpy body; the reply is the bare action array.
@@ -297,7 +262,7 @@ def test_serve_records_every_session_into_an_episode_store(episode, tmp_path, ca
         for o in episode[:6]
     ]
     recorder = Recorder(tmp_path / "rec", max_bytes=1 << 30, about={"adapter": "native"})
-    with Served(model, make_adapter("native", model), recorder=recorder) as served:
+    with Served(model, adapter=make_adapter("native", model), recorder=recorder) as served:
         with PolicyClient(port=served.config.port, timeout=60) as client:
             first = client.infer(stream[0])["actions"]
             client.observe(stream[1])  # executing the chunk's second action

@@ -18,8 +18,8 @@ import json_numpy
 import msgpack
 import numpy as np
 import pytest
-import uvicorn
 from helpers import small_model
+from served import Served, free_port
 
 from fourdvla.client import PolicyClient
 from fourdvla.model.tokenizer import IM_END, IM_START
@@ -27,47 +27,6 @@ from fourdvla.policy import FourDVLAPolicy
 from fourdvla.serve import wire
 from fourdvla.serve.batcher import Batcher, model_thread
 from fourdvla.serve.config import ServeConfig, read_api_key
-from fourdvla.serve.server import create_app
-from fourdvla.serve.transport import uvicorn_config
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Served:
-    """A real uvicorn server with the library's settings (``uvicorn_config``), in a thread."""
-
-    def __init__(self, model, executor=None, **options):
-        self.config = ServeConfig(port=free_port(), **options)
-        self.app = create_app(model, self.config, executor)
-        self.server = uvicorn.Server(uvicorn_config(self.app, self.config, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.thread.start()
-        deadline = time.time() + 30
-        while not self.server.started:
-            assert time.time() < deadline
-            time.sleep(0.02)
-        scheme = "https" if self.config.tls_certfile else "http"
-        self.url = f"{scheme}://127.0.0.1:{self.config.port}"
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.server.should_exit = True
-        self.thread.join(timeout=10)
-
-    def act(self, observation: dict, timeout=60, **extra) -> httpx.Response:
-        body = json_numpy.dumps({**observation, **extra})
-        return httpx.post(self.url + "/act", content=body, timeout=timeout)
-
-    def session(self) -> str:
-        reply = httpx.post(self.url + "/sessions")
-        assert reply.status_code == 200, reply.text
-        return reply.json()["session_id"]
 
 
 class Gate:
