@@ -494,3 +494,18 @@ def test_serve_and_eval_take_a_revision(offline_cache, tmp_path, capsys, command
     if command == "serve":  # and a local folder refuses one
         assert main(["serve", str(tmp_path / "a"), "--revision", "v1"]) == 2
         assert "is for a Hub repository" in capsys.readouterr().err
+
+
+def test_evaluate_libero_takes_a_repo_id(offline_cache, tmp_path):
+    """The library's evaluation, not only the command line, loads a Hub id's cached snapshot and
+    names that snapshot's weights."""
+    pytest.importorskip("libero.libero", reason="needs the sim extra")
+    from fourdvla.eval import EvalSettings, evaluate_libero
+    from fourdvla.eval.runner import checkpoint_hash
+
+    saved_model(tmp_path / "ckpt", views=("agentview",))
+    snapshot = cache_snapshot(offline_cache, REPO, tmp_path / "ckpt", COMMIT_A)
+    settings = EvalSettings(REPO, tmp_path / "eval", height=64, width=64, max_steps=2)
+    info = evaluate_libero(settings, tasks=[0], init_states=[0], seeds=[0], progress=False)
+    assert info["overall"]["n_episodes"] == 1
+    assert info["protocol"]["checkpoint_sha256"] == checkpoint_hash(snapshot)

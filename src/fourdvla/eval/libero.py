@@ -26,6 +26,7 @@ from fourdvla.eval.report import (
 from fourdvla.eval.rollout import EvalJob
 from fourdvla.eval.runner import EvalSettings, run_jobs
 from fourdvla.model import FourDVLAConfig
+from fourdvla.model.hub import resolve_checkpoint
 from fourdvla.policy import check_execute
 from fourdvla.sim.cameras import TEST_AZIMUTHS, TRAIN_AZIMUTHS, view_name
 from fourdvla.sim.env import suite_tasks
@@ -45,6 +46,7 @@ def evaluate_libero(
     """Evaluate ``settings.checkpoint`` (or the model of ``settings.server``) on LIBERO (every
     task of ``suite`` unless ``tasks``) into ``settings.out``; writes eval_info.json and
     returns it."""
+    settings = _local(settings)
     config = _model_config(settings)
     tasks = list(range(len(suite_tasks(suite)))) if tasks is None else list(tasks)
     camera_map = tuple((v, v) for v in config.views)
@@ -65,6 +67,7 @@ def evaluate_mvbench(
     primary view is fed the rig view ``mv_<azimuth>`` (other views, e.g. the wrist, stay as
     they are). Results are grouped by view; writes the paper's table (``mvbench_table.txt``) and
     a polar plot."""
+    settings = _local(settings)
     config = _model_config(settings)
     suite = "libero_spatial"
     tasks = list(range(len(suite_tasks(suite)))) if tasks is None else list(tasks)
@@ -88,6 +91,15 @@ def evaluate_mvbench(
     (out / "mvbench_table.txt").write_text(azimuth_table(info) + "\n")
     polar_plot(info, out / "mvbench_polar.png")
     return info
+
+
+def _local(settings: EvalSettings) -> EvalSettings:
+    """The settings with a Hub repository id as checkpoint replaced by its cached snapshot
+    (``hub.resolve_checkpoint``, revision main), once: the workers load that folder and the
+    results name its weights' sha256."""
+    if settings.server or not settings.checkpoint:
+        return settings
+    return replace(settings, checkpoint=str(resolve_checkpoint(settings.checkpoint)))
 
 
 def _model_config(settings: EvalSettings) -> FourDVLAConfig | ServedModel:
