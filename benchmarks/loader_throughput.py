@@ -24,7 +24,8 @@ import numpy as np
 import torch
 
 from fourdvla.data.dataset import EpisodeDataset
-from fourdvla.data.store import Episode, EpisodeStore
+from fourdvla.data.episode import Episode
+from fourdvla.data.store import EpisodeStore
 from fourdvla.model import FourDVLA
 from fourdvla.synthetic import synthetic_episode
 

@@ -62,7 +62,8 @@ def build_store(root: Path, views: tuple[str, ...], size: int, samples: int) -> 
     fixed camera, a second one its wrist camera."""
     import numpy as np
 
-    from fourdvla.data.store import Episode, EpisodeStore
+    from fourdvla.data.episode import Episode
+    from fourdvla.data.store import EpisodeStore
     from fourdvla.synthetic import synthetic_episode
 
     steps = 30

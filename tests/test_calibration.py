@@ -231,7 +231,8 @@ def test_serve_refuses_a_bad_file_before_loading_and_a_view_the_model_lacks(
 def synthetic_store(root, episode) -> str:
     """The synthetic episode as a simulator episode of a store (its calibration is the truth),
     with the end-effector pose as its proprioception."""
-    from fourdvla.data.store import Episode, EpisodeStore
+    from fourdvla.data.episode import Episode
+    from fourdvla.data.store import EpisodeStore
 
     cameras = {
         name: {

@@ -7,7 +7,8 @@ import torch
 from helpers import small_model
 
 from fourdvla.data.dataset import EpisodeDataset
-from fourdvla.data.store import Episode, EpisodeError, EpisodeReader, EpisodeStore
+from fourdvla.data.episode import Episode, EpisodeError, EpisodeReader
+from fourdvla.data.store import EpisodeStore
 from fourdvla.geometry import backproject, crop_box, look_at
 from fourdvla.normalize import ActionNormalizer
 from fourdvla.observation import validate_observation

@@ -14,7 +14,8 @@ from test_data import make_episode
 
 from fourdvla.data.droid import read_raw_episode
 from fourdvla.data.droid_recordings import DroidError, depth_array, stereo_frames
-from fourdvla.data.store import EpisodeError, EpisodeReader, EpisodeStore
+from fourdvla.data.episode import EpisodeError, EpisodeReader
+from fourdvla.data.store import EpisodeStore
 
 STEPS = 40_000_000  # a 10 KB file declaring 40 M steps
 

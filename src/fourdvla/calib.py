@@ -31,7 +31,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fourdvla.calibration import Calibration
-from fourdvla.data.store import EpisodeReader, EpisodeStore
+from fourdvla.data.episode import EpisodeReader
+from fourdvla.data.store import EpisodeStore
 from fourdvla.geometry import backproject, project
 
 RED, GREEN = (255, 40, 40), (40, 230, 40)

@@ -1,5 +1,6 @@
 """The data layer: the episode store, LIBERO demo conversion, and the training dataset."""
 
-from fourdvla.data.store import Episode, EpisodeError, EpisodeReader, EpisodeStore
+from fourdvla.data.episode import Episode, EpisodeError, EpisodeReader
+from fourdvla.data.store import EpisodeStore
 
 __all__ = ["Episode", "EpisodeError", "EpisodeReader", "EpisodeStore"]

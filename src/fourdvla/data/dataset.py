@@ -33,7 +33,8 @@ import numpy as np
 import torch
 
 from fourdvla.data.chaos import FrameChaos
-from fourdvla.data.store import EpisodeError, EpisodeReader, EpisodeStore
+from fourdvla.data.episode import EpisodeError, EpisodeReader
+from fourdvla.data.store import EpisodeStore
 from fourdvla.geometry import crop_box
 from fourdvla.model.processor import FourDVLAProcessor, Sample
 from fourdvla.normalize import ActionNormalizer, ActionStatistics

@@ -44,9 +44,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from fourdvla.data.droid_recordings import DroidError, check_serial, depth_array, stereo_frames
+from fourdvla.data.episode import Episode
 from fourdvla.data.shards import plan_shards, run_sharded
 from fourdvla.data.stereo import StereoMatcher, stereo_depth
-from fourdvla.data.store import Episode
 from fourdvla.data.trajectory import Preprocessing, Selection, Trajectory, select
 from fourdvla.geometry import resize_rgbd, rigidity_error
 

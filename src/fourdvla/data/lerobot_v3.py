@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fourdvla.data.episode import Episode
 from fourdvla.data.rgb_only import (
     PAPER_PREPROCESSING,
     SkipEpisode,
@@ -32,7 +33,6 @@ from fourdvla.data.rgb_only import (
     rgb_only_episode,
     select_or_skip,
 )
-from fourdvla.data.store import Episode
 from fourdvla.data.trajectory import Preprocessing, Trajectory
 
 # Store camera name -> LeRobot video key (the first one present in info.json is used).

@@ -30,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fourdvla.data.store import Episode, EpisodeStore
+from fourdvla.data.episode import Episode
+from fourdvla.data.store import EpisodeStore
 from fourdvla.jobs import Resources, row, run
 from fourdvla.sim.cameras import DEFAULT_CAMERAS
 from fourdvla.sim.env import CONTROL_HZ, find_task, rig_env

@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from fourdvla.data.store import Episode, EpisodeStore
+from fourdvla.data.episode import Episode
+from fourdvla.data.store import EpisodeStore
 from fourdvla.data.trajectory import Preprocessing, Selection, Trajectory, select
 from fourdvla.geometry import intrinsics_from_fov, resize_rgb
 

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fourdvla.data.episode import Episode
 from fourdvla.data.rgb_only import (
     PAPER_PREPROCESSING,
     Item,
@@ -33,7 +34,6 @@ from fourdvla.data.rgb_only import (
     rgb_only_episode,
     select_or_skip,
 )
-from fourdvla.data.store import Episode
 from fourdvla.data.trajectory import Preprocessing, Trajectory
 
 RLDS_CONTROL_HZ = 15.0  # DROID is recorded at 15 Hz; the RLDS release has no timestamps

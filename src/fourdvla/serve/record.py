@@ -33,7 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fourdvla.data.store import Episode, EpisodeStore
+from fourdvla.data.episode import Episode
+from fourdvla.data.store import EpisodeStore
 from fourdvla.geometry import valid_depth
 from fourdvla.observation import validate_observation
 
