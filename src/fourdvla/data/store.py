@@ -4,7 +4,7 @@ reasons behind it.
 
 Writes are atomic: an episode is written to ``<name>.h5.partial`` and renamed when complete, and
 only then listed in ``index.jsonl``, so a reader never takes an interrupted episode for a whole
-one and a re-run of a conversion skips what is already there (``EpisodeStore.contains``).
+one and a re-run of a conversion skips what is already there (``name in store``).
 """
 
 from __future__ import annotations
