@@ -316,16 +316,13 @@ def make_obs(store) -> dict:
 
 def test_the_server_serves_an_autoregressive_model_that_reads_the_state(episode):
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
-    from test_serve import Running  # the serve extra
+    from served import Served  # the serve extra
 
     model = fast_model("autoregressive", views=("agentview",), proprio=True, proprio_dim=3)
     obs = {k: episode[4][k] for k in ("instruction", "state")}
     obs["cameras"] = {"agentview": episode[4]["cameras"]["agentview"]}
     expected = FourDVLAPolicy(model).step(obs)
-    running = Running(model, max_message_bytes=4 << 20, max_image_side=512, max_wait_ms=20)
-    try:
+    with Served(model, max_message_bytes=4 << 20, max_image_side=512, max_wait_ms=20) as running:
         client = WebsocketClientPolicy(host="127.0.0.1", port=running.config.port)
         served = client.infer(obs)["actions"]
-    finally:
-        running.stop()
     np.testing.assert_allclose(served, expected, atol=1e-6)
