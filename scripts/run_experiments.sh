@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Every experiment in the background, resumable, one seed at a time, so a cut-off session leaves
 # whole seeds: the history-budget options, all seeds (issue 18; its mbs runs are the history
-# experiment's, so they serve both), the history experiment's seed 0 (every arm), then the
-# spatial experiments' seeds (chaos with the 3d models' test-time ablation, then MV-Bench; they
-# share the recordings in outputs/experiments/spatial), then the history experiment's other seeds. Finished runs are
+# experiment's, so they serve both), the history experiment's seed 0 (every arm) and its other
+# seeds (the arms its claims rest on), then the spatial experiments' seeds (chaos with the 3d
+# models' test-time ablation, then MV-Bench; they share the recordings in
+# outputs/experiments/spatial). Finished runs are
 # skipped. Each finished run's JSON is committed as it lands (only the results folders), so an
 # interrupted experiment continues in a later session.
 set -uo pipefail
@@ -27,10 +28,10 @@ status=0
 {
   experiment history-budget &&
     experiment history --seeds 0 &&
+    experiment history --seeds 1,2 &&
     for seed in 0 1 2; do
       experiment chaos --seeds "$seed" && experiment mvbench --seeds "$seed" || exit $?
-    done &&
-    experiment history --seeds 1,2
+    done
 } || status=$?
 commit_results
 exit $status
