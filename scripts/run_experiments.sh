@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Every experiment in the background, resumable, one seed at a time, so a cut-off session leaves
 # whole seeds: the history-budget options, all seeds (issue 18; its mbs runs are the history
-# experiment's, so they serve both), the history experiment's seed 0 (every arm) and its other
-# seeds (the arms its claims rest on), then the spatial experiments' seeds (chaos with the 3d
+# experiment's, so they serve both), the history experiment's seeds 1-2 (the arms its claims
+# rest on) and its seed 0 (every arm), then the spatial experiments' seeds (chaos with the 3d
 # models' test-time ablation, then MV-Bench; they share the recordings in
 # outputs/experiments/spatial). Finished runs are
 # skipped. Each finished run's JSON is committed as it lands (only the results folders), so an
@@ -27,8 +27,8 @@ experiment() { .venv/bin/fourdvla experiment "$@" --workers 2 --ablate; }
 status=0
 {
   experiment history-budget &&
-    experiment history --seeds 0 &&
     experiment history --seeds 1,2 &&
+    experiment history --seeds 0 &&
     for seed in 0 1 2; do
       experiment chaos --seeds "$seed" && experiment mvbench --seeds "$seed" || exit $?
     done
