@@ -8,7 +8,9 @@ head, side by side.
 - uniform / grid / Q-Former / adaptive: the other samplers at the same n and k, cached
   (``docs/ablations.md``);
 - autoregressive / diffusion head: single frame with the other heads (the paper's head table
-  compares FPS at one frame: MLP 12.6, AR 0.6, diffusion 8.7);
+  compares FPS at one frame: MLP 12.6, AR 0.6, diffusion 8.7), predicting one action, and
+  each head again predicting a chunk of 8, as the closed-loop experiments' models do (the
+  autoregressive head then decodes 7 x 8 tokens);
 - the history budget options (``docs/ablations.md``), MBS cached: history features derived from
   the current encode (``history_from_current``, no 224 x 224 vision pass), 16 or 4 tokens a
   history frame (``history_pool`` 2 or 4), and both together.
@@ -56,14 +58,26 @@ CONFIGS = {
     "adaptive": ({"sampler": "adaptive"}, True),
     "AR head": ({"num_frames": 1, "head": "autoregressive"}, True),
     "diffusion head": ({"num_frames": 1, "head": "diffusion"}, True),
+    "MLP head, chunk 8": ({"num_frames": 1, "chunk": 8}, True),
+    "AR head, chunk 8": ({"num_frames": 1, "head": "autoregressive", "chunk": 8}, True),
+    "diffusion head, chunk 8": ({"num_frames": 1, "head": "diffusion", "chunk": 8}, True),
     "derived history": ({"history_from_current": True}, True),
     "16 tokens a frame": ({"history_pool": 2}, True),
     "4 tokens a frame": ({"history_pool": 4}, True),
     "derived + 16 tokens": ({"history_from_current": True, "history_pool": 2}, True),
     "derived + 4 tokens": ({"history_from_current": True, "history_pool": 4}, True),
 }
-# Named lists for --configs: the history budget options beside single frame and the paper's.
+# Named lists for --configs: the history budget options beside single frame and the paper's;
+# the three heads predicting one action and a chunk of 8.
 GROUPS = {
+    "heads": [
+        "single frame",
+        "AR head",
+        "diffusion head",
+        "MLP head, chunk 8",
+        "AR head, chunk 8",
+        "diffusion head, chunk 8",
+    ],
     "budget": [
         "single frame",
         "MBS, cached",
@@ -392,6 +406,16 @@ def main() -> None:
                 else ""
             )
         )
+    if {"MLP head, chunk 8", "AR head, chunk 8"} <= set(by_name):
+        mlp = by_name["MLP head, chunk 8"]["times_ms"]
+        for head in ("AR head, chunk 8", "diffusion head, chunk 8"):
+            if head in by_name:
+                pairs = zip(by_name[head]["times_ms"], mlp, strict=True)
+                ratio = statistics.median(mine / theirs for mine, theirs in pairs)
+                print(
+                    f"predicting a chunk of 8: MLP head / {head.split(',')[0]} steps per "
+                    f"second = {ratio:.1f}x paired"
+                )
     print(
         f"components: vision tower {parts['vision_current_ms']:.0f} ms at the current size, "
         f"{parts['vision_history_ms']:.0f} ms at the history size; language model "
