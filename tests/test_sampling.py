@@ -74,6 +74,8 @@ def test_memory_bank_sampling_matches_algorithm_1(n, k, d, seed, quantised):
     assert all(0 <= j < n for j in got)
     if n <= k:
         assert got == list(range(n))
+    else:  # both branches end by keeping t - j: the window's oldest frame, as uniform keeps it
+        assert got[-1] == n - 1 == uniform_sample(n, k)[-1]
 
 
 def test_memory_bank_sampling_drops_redundant_frames_and_keeps_the_rare_one():
