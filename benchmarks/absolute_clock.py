@@ -8,7 +8,7 @@ grasp pause, lift); a model that leans on it fails when the clock is off, one th
 images does not.
 
     python benchmarks/absolute_clock.py outputs/experiments/history/runs/absolute_seed0 \
-        --shifts -20,20 --out benchmarks/results/absolute_clock_seed0.json
+        --shifts=-20,20 --out benchmarks/results/absolute_clock_seed0.json
 """
 
 from __future__ import annotations
