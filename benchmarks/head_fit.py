@@ -4,7 +4,9 @@ store, each model predicts its chunk (the heads' inference path: MLP regression,
 autoregressive decoding, DDIM sampling) and the script compares it with the sample's targets,
 in the normalised units the heads share ([-1, 1] between the 1st and 99th percentiles of each
 dimension): mean absolute error of translation and rotation over the chunk, and how often the
-gripper decision (score > 0: closed) matches the label.
+gripper decision (score > 0: closed) matches the label. ``--diffusion-steps`` samples a
+diffusion head with another number of DDIM steps: a noise predictor that is right everywhere
+does no worse with more.
 
     python benchmarks/head_fit.py \
         outputs/experiments/history/runs/{mbs,autoregressive,diffusion}_seed0 \
@@ -23,10 +25,16 @@ import torch
 
 from fourdvla.data.dataset import EpisodeDataset
 from fourdvla.model import FourDVLA
+from fourdvla.model.configuration import FourDVLAConfig
 
 
-def measure(run: Path, store: Path, samples: int) -> dict:
-    model = FourDVLA.from_pretrained(run / "model").eval()
+def measure(run: Path, store: Path, samples: int, diffusion_steps: int | None = None) -> dict:
+    """``diffusion_steps``: DDIM steps for a diffusion head (None: the model's own)."""
+    changes = {}
+    if diffusion_steps and FourDVLAConfig.load(run / "model" / "config.json").head == "diffusion":
+        changes["diffusion_inference_steps"] = diffusion_steps
+    model = FourDVLA.from_pretrained(run / "model", **changes).eval()
+    torch.manual_seed(0)  # the diffusion head samples from noise: the same draws every run
     data = EpisodeDataset(store, model.processor)
     errors = {"translation": [], "rotation": [], "gripper_agrees": []}
     with torch.no_grad():
@@ -42,6 +50,7 @@ def measure(run: Path, store: Path, samples: int) -> dict:
         "run": run.name,
         "head": model.config.head,
         "samples": samples,
+        "diffusion_inference_steps": model.config.diffusion_inference_steps,
         **{key: float(np.mean(values)) for key, values in errors.items()},
     }
 
@@ -51,12 +60,15 @@ def main() -> None:
     parser.add_argument("runs", type=Path, nargs="+", help="trained run folders")
     parser.add_argument("--store", type=Path, default=Path("outputs/experiments/history/episodes"))
     parser.add_argument("--samples", type=int, default=64)
+    parser.add_argument(
+        "--diffusion-steps", type=int, help="DDIM steps for diffusion heads (default: their own)"
+    )
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args()
     results = []
     print(f"{'run':<22} {'head':<15} {'translation MAE':>16} {'rotation MAE':>13} {'gripper':>8}")
     for run in args.runs:
-        r = measure(run, args.store, args.samples)
+        r = measure(run, args.store, args.samples, args.diffusion_steps)
         results.append(r)
         print(
             f"{r['run']:<22} {r['head']:<15} {r['translation']:>16.3f} {r['rotation']:>13.3f} "
