@@ -34,7 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from fourdvla.data.store import EpisodeStore
-from fourdvla.sampling import cosine, memory_bank_sample, uniform_sample
+from fourdvla.model.configuration import DataNeeds, FourDVLAConfig
+from fourdvla.sampling import cosine, history_offsets
 from fourdvla.sim.expert import CLOSE_STEPS
 
 # The history experiment's arms that differ in which frames they read: (sampler, n, k).
@@ -48,12 +49,11 @@ SAMPLERS = {
 }
 
 
-def offsets(sampler: str, window: int, k: int, phi: np.ndarray, t: int) -> list[int]:
-    """The offsets picked at step t (0 first) from the frames t, t - 1, ... of ``phi``."""
-    recent = phi[t::-1][:window]
-    if sampler == "uniform":
-        return uniform_sample(len(recent), k)
-    return memory_bank_sample(recent, k)
+def data_needs(sampler: str, window: int, k: int) -> DataNeeds:
+    """The sampling part of a tiny model's config with this sampler, n and k: what training
+    and the policy read (``FourDVLAConfig.data_needs``)."""
+    config = FourDVLAConfig.from_preset("tiny", sampler=sampler, window=window, num_frames=k)
+    return config.data_needs()
 
 
 def pause_steps(actions: np.ndarray) -> set[int]:
@@ -67,6 +67,7 @@ def pause_steps(actions: np.ndarray) -> set[int]:
 def measure(store: EpisodeStore, camera: str) -> dict:
     keys = ("reach", "moved_cm", "middle", "redundant_cm", "max_cosine", "pause_escape")
     rows = {name: {key: [] for key in keys} for name in SAMPLERS}
+    needs = {arm: data_needs(*spec) for arm, spec in SAMPLERS.items()}
     for name in store.names():
         with store.open(name) as episode:
             phi, proprio, actions = episode.phi(camera), episode.proprio(), episode.actions
@@ -76,8 +77,8 @@ def measure(store: EpisodeStore, camera: str) -> dict:
         pause = pause_steps(actions)
         first_pause = {t: max(s for s in pause if s <= t and s - 1 not in pause) for t in pause}
         for t in range(len(actions)):
-            for arm, (sampler, window, k) in SAMPLERS.items():
-                picked = offsets(sampler, window, k, phi, t)
+            for arm in SAMPLERS:
+                picked = history_offsets(needs[arm], phi[t::-1])  # newest first, as in training
                 oldest = max(picked)
                 rows[arm]["reach"].append(oldest)
                 rows[arm]["moved_cm"].append(
