@@ -2,10 +2,11 @@
 The history experiment's absolute arm is tested again, closed loop on the experiment's own
 protocol, with its table of step codes shifted by ``s`` steps: at episode step t the model
 reads the code it learned for step t - s, so with s > 0 it believes it is s steps earlier than
-it is, with s < 0 later. The scripted expert's trajectories keep nearly the same timing from
-one episode to the next, so a step code alone can tell the phase of the task (approach, the
-grasp pause, lift); a model that leans on it fails when the clock is off, one that reads the
-images does not.
+it is, with s < 0 later. Where the scripted expert's trajectories of a task keep much the same
+timing from one episode to the next, a step code alone can tell the phase of the task
+(approach, the grasp pause, lift); a model that leans on it fails when the clock is off, one
+that reads the images does not. The script also reports the training trajectories' lengths
+per task (``episode_steps``), the spread of that timing.
 
     python benchmarks/absolute_clock.py outputs/experiments/history/runs/absolute_seed0 \
         --shifts=-20,20 --out benchmarks/results/absolute_clock_seed0.json
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from fourdvla.data.store import EpisodeStore
 from fourdvla.experiments.common import evaluate_run, interval
 from fourdvla.experiments.history import HistoryProtocol
 from fourdvla.model import FourDVLA
@@ -40,20 +42,38 @@ def shifted(model: Path, shift: int) -> Path:
     return path
 
 
+def episode_steps(store: EpisodeStore) -> dict[str, list[int]]:
+    """Shortest and longest trajectory of each task in ``store``, in control steps."""
+    steps: dict[str, list[int]] = {}
+    for name in store.names():
+        with store.open(name) as episode:
+            task = f"task{episode.metadata['task']}"
+            steps.setdefault(task, []).append(len(episode))
+    return {task: [min(n), max(n)] for task, n in sorted(steps.items())}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run", type=Path, help="a trained absolute arm's run folder")
+    parser.add_argument(
+        "run", type=Path, help="a trained absolute arm's run folder, <experiment out>/runs/<name>"
+    )
     parser.add_argument("--shifts", default="-20,20", help="clock shifts in steps, comma-separated")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", help="write the results as JSON here")
     args = parser.parse_args()
     protocol = HistoryProtocol()
+    out = args.run.parent.parent  # the experiment's folder: episodes/, runs/, eval/
+    lengths = episode_steps(EpisodeStore(out / "episodes"))
+    print(
+        "training trajectories, steps by task: "
+        + ", ".join(f"{task} {low}-{high}" for task, (low, high) in lengths.items())
+    )
     results = {}
     for shift in (int(s) for s in args.shifts.split(",")):
         checkpoint = shifted(args.run / "model", shift)
         counts = evaluate_run(
             checkpoint,
-            args.run.parent.parent / "eval" / f"{args.run.name}_clock{shift:+d}",
+            out / "eval" / f"{args.run.name}_clock{shift:+d}",
             None,
             protocol.recording,
             protocol.evaluation,
@@ -67,7 +87,11 @@ def main() -> None:
             f"({low:.0f}-{high:.0f}%)"
         )
     if args.out:
-        Path(args.out).write_text(json.dumps({"run": str(args.run), "shifts": results}, indent=1))
+        Path(args.out).write_text(
+            json.dumps(
+                {"run": str(args.run), "episode_steps": lengths, "shifts": results}, indent=1
+            )
+        )
         print(f"wrote {args.out}")
 
 
