@@ -480,8 +480,8 @@ def test_sigterm_answers_the_steps_in_flight(model, stream, expected, tmp_path):
         base = os.getpriority(os.PRIO_PROCESS, 0)
         nice = thread_niceness(process.pid)
         assert nice[process.pid] == base
-        if base <= 9:  # run at nice 10 or more, 10 levels lower do not fit below 19
-            assert base + 10 in set(nice.values())
+        if base < 19:  # Linux clamps at 19; a suite run at nice 19 has no lower level left
+            assert min(19, base + 10) in set(nice.values()) - {base}
         got = {}
 
         def step():
