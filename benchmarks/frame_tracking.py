@@ -1,0 +1,178 @@
+"""Does a trained model read the robot frame from its 3D points? Two measurements on samples of
+the run's own training data (its view pool and its chaos), both about the direction of the
+predicted end-effector displacement in the xy plane of the robot base (the chunk's summed
+translation; chaos turns the frame about base z, so that is the direction a frame change turns):
+
+- **training fit**: each (trajectory, view) pair's labels are in a frame turned by its chaos
+  angle theta. Angle psi between the prediction and the label in the robot's own frame, regressed
+  on theta: slope 1 when the model follows each pair's frame, 0 when it predicts one direction
+  for every frame (the mean label, all an RGB model can learn).
+- **points turned**: the same samples with every camera pose, so every 3D point, turned further
+  by delta about base z, the images unchanged. Angle between the prediction with delta and
+  without, regressed on delta: slope 1 when the prediction turns with the points, as it must in
+  a model that infers the frame from them; 0 when the points do not steer it.
+
+Samples are spread evenly over the data; those with the smaller half of label displacements
+(waiting, grasping) are left out, since their direction is noise. Angles are in degrees.
+
+    python benchmarks/frame_tracking.py outputs/experiments/spatial/runs/{3d,rgb}_level3_seed0 \
+        --out benchmarks/results/frame_tracking_seed0.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from fourdvla.data.chaos import FrameChaos
+from fourdvla.data.dataset import EpisodeDataset
+from fourdvla.geometry import change_robot_frame
+from fourdvla.model import FourDVLA
+
+DELTAS_DEG = (-90.0, -45.0, 45.0, 90.0)
+
+
+@dataclass(frozen=True)
+class TurnedPoints:
+    """A run's chaos with every camera pose turned by a further ``delta_deg`` degrees about the
+    base z axis (so the 3D points turn; the images and the labels do not)."""
+
+    chaos: FrameChaos
+    delta_deg: float
+
+    def actions(self, episode: str, camera: str, actions, action_rotation: str) -> np.ndarray:
+        return self.chaos.actions(episode, camera, actions, action_rotation)
+
+    def camera(self, episode: str, camera: str, view: dict) -> dict:
+        moved = self.chaos.camera(episode, camera, view)
+        turn = Rotation.from_euler("z", self.delta_deg, degrees=True)
+        pose = change_robot_frame(turn, np.zeros(3), cam_to_base=moved["cam_to_base"]).cam_to_base
+        return {**moved, "cam_to_base": pose.astype(moved["cam_to_base"].dtype)}
+
+
+def xy_angle(displacement: np.ndarray) -> np.ndarray:
+    """(N, >=2) displacements -> their direction in the base xy plane, degrees."""
+    return np.degrees(np.arctan2(displacement[:, 1], displacement[:, 0]))
+
+
+def wrap(angle: np.ndarray) -> np.ndarray:
+    """Degrees into [-180, 180)."""
+    return (np.asarray(angle) + 180.0) % 360.0 - 180.0
+
+
+def slope(x: np.ndarray, y: np.ndarray) -> float:
+    """Least-squares slope of y on x through the origin (both are angles relative to a
+    reference that x = 0 leaves unchanged)."""
+    return float(np.dot(x, y) / np.dot(x, x))
+
+
+def predict_displacements(model: FourDVLA, data: EpisodeDataset, indices, batch: int) -> np.ndarray:
+    """The chunk's summed predicted translation (N, 3), raw units, in the data's frame."""
+    out = []
+    with torch.no_grad():
+        for start in range(0, len(indices), batch):
+            inputs = model.processor.collate([data[int(i)] for i in indices[start : start + batch]])
+            prediction = model(dataclasses.replace(inputs, actions=None)).prediction.float()
+            raw = data.normalizer.unnormalize(prediction.numpy())
+            out.append(raw[:, :, :3].sum(axis=1))
+    return np.concatenate(out)
+
+
+def measure(run: Path, store: Path, samples: int, ablate: bool, batch: int) -> dict:
+    model = FourDVLA.from_pretrained(run / "model", **({"spatial": False} if ablate else {}))
+    model.eval()
+    recipe = json.loads((run / "recipe.json").read_text())
+    chaos = FrameChaos(
+        recipe.get("chaos_rotation_deg", 0.0),
+        recipe.get("chaos_translation_m", 0.0),
+        recipe["seed"],
+    )
+    pool = tuple(recipe["view_pool"])
+    data = EpisodeDataset(store, model.processor, view_pool=pool, chaos=chaos, augment=False)
+    chunk = model.config.chunk
+
+    # Labels: the chunk's summed translation in the robot's own frame and the pair's angle.
+    candidates = np.linspace(0, len(data) - 1, samples).astype(int)
+    own, theta = [], []
+    for i in candidates:
+        name, camera, t = data.locate_source(int(i))
+        labels = data.actions(name, camera)  # in the pair's frame: turned back below
+        steps = np.minimum(t + np.arange(chunk), len(labels) - 1)
+        q, _ = chaos.frame(name, camera)
+        own.append(q.inv().apply(labels[steps, :3].sum(axis=0)))
+        theta.append(q.as_euler("xyz", degrees=True)[2])
+    own, theta = np.array(own), np.array(theta)
+    magnitude = np.linalg.norm(own[:, :2], axis=1)
+    keep = magnitude >= np.median(magnitude)
+    indices, own, theta = candidates[keep], own[keep], theta[keep]
+
+    predicted = predict_displacements(model, data, indices, batch)
+    psi = wrap(xy_angle(predicted) - xy_angle(own))
+    result = {
+        "run": run.name,
+        "ablated": ablate,
+        "spatial": model.spatial_embedding is not None,
+        "chaos_rotation_deg": chaos.rotation_deg,
+        "samples": len(indices),
+        "training_fit_slope": slope(theta, psi) if np.any(theta) else None,
+        "training_fit_mean_abs_error_deg": float(np.abs(wrap(psi - theta)).mean()),
+    }
+    if model.spatial_embedding is not None:
+        turned = []
+        for delta in DELTAS_DEG:
+            moved = EpisodeDataset(
+                store,
+                model.processor,
+                view_pool=pool,
+                chaos=TurnedPoints(chaos, delta),
+                augment=False,
+            )
+            response = wrap(xy_angle(predict_displacements(model, moved, indices, batch)))
+            turned.append((delta, wrap(response - xy_angle(predicted))))
+        deltas = np.concatenate([np.full(len(r), d) for d, r in turned])
+        responses = np.concatenate([r for _, r in turned])
+        result["points_turned_slope"] = slope(deltas, responses)
+        result["points_turned_mean_deg"] = {
+            str(int(d)): float(np.mean(r)) for d, r in turned
+        }  # the mean turn of the prediction per delta
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="trained run folders")
+    parser.add_argument("--store", type=Path, default=Path("outputs/experiments/spatial/episodes"))
+    parser.add_argument("--samples", type=int, default=160, help="before the half left out")
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument(
+        "--ablate", action="store_true", help="also each 3d run with its embedding removed"
+    )
+    parser.add_argument("--out", type=Path, help="write the results as JSON here")
+    args = parser.parse_args()
+    rows = []
+    for run in args.runs:
+        rows.append(measure(run, args.store, args.samples, False, args.batch))
+        if args.ablate and rows[-1]["spatial"]:
+            rows.append(measure(run, args.store, args.samples, True, args.batch))
+    print(f"{'run':<24} {'ablated':>7} {'fit slope':>9} {'fit err':>8} {'turn slope':>10}")
+    for r in rows:
+        fit = "-" if r["training_fit_slope"] is None else f"{r['training_fit_slope']:.2f}"
+        turn = f"{r['points_turned_slope']:.2f}" if "points_turned_slope" in r else "-"
+        error = r["training_fit_mean_abs_error_deg"]
+        print(f"{r['run']:<24} {r['ablated']!s:>7} {fit:>9} {error:>7.1f}° {turn:>10}")
+    if args.out:
+        config = {**vars(args), "runs": [str(r) for r in args.runs], "store": str(args.store)}
+        config["out"] = str(args.out)
+        args.out.write_text(json.dumps({"args": config, "results": rows}, indent=2) + "\n")
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,90 @@
+"""benchmarks/frame_tracking.py: the counterfactual it rests on (3D points turned, nothing else)
+and its measurement on a saved run."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+from test_data import make_episode
+
+from fourdvla.data.chaos import FrameChaos
+from fourdvla.data.dataset import EpisodeDataset
+from fourdvla.data.store import EpisodeStore
+from fourdvla.model import FourDVLA
+
+SCRIPT = Path(__file__).parents[1] / "benchmarks" / "frame_tracking.py"
+spec = importlib.util.spec_from_file_location("frame_tracking", SCRIPT)
+frame_tracking = importlib.util.module_from_spec(spec)
+sys.modules[spec.name] = frame_tracking  # dataclasses look their module up there
+spec.loader.exec_module(frame_tracking)
+
+SMALL = {"current_size": (56, 56), "history_size": (28, 28), "window": 4, "num_frames": 2}
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    store = EpisodeStore(tmp_path_factory.mktemp("tracking") / "store", create=True)
+    for i in range(2):
+        episode = make_episode(steps=8, seed=i, views=("agentview",))
+        episode.metadata["action_rotation"] = "rotvec"
+        store.write(f"ep{i}", episode)
+    return store
+
+
+def model(**overrides):
+    return FourDVLA.from_preset("tiny", views=("rig",), chunk=2, **SMALL, **overrides)
+
+
+def test_turned_points_turn_every_point_about_base_z_and_nothing_else(store):
+    chaos = FrameChaos(rotation_deg=30, translation_m=0.5, seed=2)
+    processor = model().processor
+    plain = EpisodeDataset(store, processor, view_pool=("agentview",), chaos=chaos)
+    turned = EpisodeDataset(
+        store, processor, view_pool=("agentview",), chaos=frame_tracking.TurnedPoints(chaos, 90)
+    )
+    turn = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    a, b = plain[10], turned[10]
+    torch.testing.assert_close(a.actions, b.actions)
+    for want, got in zip(a.current + a.history, b.current + b.history, strict=True):
+        torch.testing.assert_close(got.pixels, want.pixels)
+        mask = want.point_mask
+        assert torch.equal(got.point_mask, mask)
+        expected = want.points[mask].double().numpy() @ turn.T
+        np.testing.assert_allclose(got.points[mask].numpy(), expected, atol=1e-5)
+
+
+def test_angles_wrap_and_the_slope_is_through_the_origin():
+    np.testing.assert_allclose(frame_tracking.wrap([190.0, -190.0, 45.0]), [-170.0, 170.0, 45.0])
+    np.testing.assert_allclose(frame_tracking.xy_angle(np.array([[0.0, 2.0, 5.0]])), [90.0])
+    x = np.array([-90.0, -45.0, 45.0, 90.0])
+    assert frame_tracking.slope(x, 0.5 * x) == pytest.approx(0.5)
+
+
+def test_an_embedding_at_its_zero_start_is_not_steered_by_the_points_and_a_trained_one_is(
+    store, tmp_path
+):
+    recipe = {"view_pool": ["agentview"], "chaos_rotation_deg": 90.0, "seed": 0}
+    results = {}
+    for name, scale in (("fresh", 0.0), ("moved", 1.0)):
+        torch.manual_seed(0)
+        m = model()
+        last = m.spatial_embedding.mlp[-1]
+        assert not last.weight.any()  # the embedding starts at zero
+        with torch.no_grad():
+            last.weight.normal_(0, scale)
+        m.save_pretrained(tmp_path / name / "model")
+        (tmp_path / name / "recipe.json").write_text(json.dumps(recipe))
+        results[name] = frame_tracking.measure(tmp_path / name, store, 16, False, 4)
+    fresh, moved = results["fresh"], results["moved"]
+    assert fresh["samples"] == moved["samples"] == 8  # the smaller half of labels left out
+    assert fresh["points_turned_slope"] == 0.0
+    assert all(v == 0.0 for v in fresh["points_turned_mean_deg"].values())
+    assert any(abs(v) > 0.1 for v in moved["points_turned_mean_deg"].values())
+    ablated = frame_tracking.measure(tmp_path / "moved", store, 16, True, 4)
+    assert not ablated["spatial"] and "points_turned_slope" not in ablated
+    assert ablated["training_fit_slope"] == pytest.approx(fresh["training_fit_slope"], abs=1e-4)
