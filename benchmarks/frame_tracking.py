@@ -11,6 +11,10 @@ translation; chaos turns the frame about base z, so that is the direction a fram
   by delta about base z, the images unchanged. Angle between the prediction with delta and
   without, regressed on delta: slope 1 when the prediction turns with the points, as it must in
   a model that infers the frame from them; 0 when the points do not steer it.
+- **offsets swapped** (chaos with rotation and translation): each pair's points are given
+  another pair's translation, its own rotation kept. The angle psi regressed on both pairs'
+  angles: a model that reads the rotation from the geometry keeps following its own pair; one
+  that recognises pairs by their offset follows the donor's.
 
 Samples are spread evenly over the data; those with the smaller half of label displacements
 (waiting, grasping) are left out, since their direction is noise. Angles are in degrees.
@@ -57,6 +61,30 @@ class TurnedPoints:
         return {**moved, "cam_to_base": pose.astype(moved["cam_to_base"].dtype)}
 
 
+@dataclass(frozen=True)
+class SwappedOffsets:
+    """A run's chaos with each pair's camera poses given another pair's translation (``donor``:
+    pair -> donor pair), its own rotation kept: the 3D points of one pair carry the offset by
+    which a per-pair lookup would recognise the donor. Labels as the run's."""
+
+    chaos: FrameChaos
+    donor: dict[tuple[str, str], tuple[str, str]]
+
+    def actions(self, episode: str, camera: str, actions, action_rotation: str) -> np.ndarray:
+        return self.chaos.actions(episode, camera, actions, action_rotation)
+
+    def camera(self, episode: str, camera: str, view: dict) -> dict:
+        q, _ = self.chaos.frame(episode, camera)
+        _, t = self.chaos.frame(*self.donor[episode, camera])
+        pose = change_robot_frame(q, t, cam_to_base=view["cam_to_base"]).cam_to_base
+        return {**view, "cam_to_base": pose.astype(view["cam_to_base"].dtype)}
+
+
+def z_angle(q: Rotation) -> float:
+    """The angle (degrees) of a rotation about base z."""
+    return float(q.as_euler("xyz", degrees=True)[2])
+
+
 def xy_angle(displacement: np.ndarray) -> np.ndarray:
     """(N, >=2) displacements -> their direction in the base xy plane, degrees."""
     return np.degrees(np.arctan2(displacement[:, 1], displacement[:, 0]))
@@ -67,10 +95,15 @@ def wrap(angle: np.ndarray) -> np.ndarray:
     return (np.asarray(angle) + 180.0) % 360.0 - 180.0
 
 
-def slope(x: np.ndarray, y: np.ndarray) -> float:
-    """Least-squares slope of y on x through the origin (both are angles relative to a
-    reference that x = 0 leaves unchanged)."""
-    return float(np.dot(x, y) / np.dot(x, x))
+def slopes(y: np.ndarray, *columns: np.ndarray) -> list[tuple[float, float]]:
+    """Least-squares slopes of y on the columns, through the origin (every regressor is an
+    angle whose 0 leaves the reference unchanged), each with its standard error."""
+    x = np.stack(columns, axis=1)
+    coefficients, *_ = np.linalg.lstsq(x, y, rcond=None)
+    residual = y - x @ coefficients
+    variance = residual @ residual / max(len(y) - x.shape[1], 1)
+    errors = np.sqrt(np.diag(variance * np.linalg.inv(x.T @ x)))
+    return [(float(c), float(e)) for c, e in zip(coefficients, errors, strict=True)]
 
 
 def predict_displacements(model: FourDVLA, data: EpisodeDataset, indices, batch: int) -> np.ndarray:
@@ -107,7 +140,7 @@ def measure(run: Path, store: Path, samples: int, ablate: bool, batch: int) -> d
         steps = np.minimum(t + np.arange(chunk), len(labels) - 1)
         q, _ = chaos.frame(name, camera)
         own.append(q.inv().apply(labels[steps, :3].sum(axis=0)))
-        theta.append(q.as_euler("xyz", degrees=True)[2])
+        theta.append(z_angle(q))
     own, theta = np.array(own), np.array(theta)
     magnitude = np.linalg.norm(own[:, :2], axis=1)
     keep = magnitude >= np.median(magnitude)
@@ -115,13 +148,15 @@ def measure(run: Path, store: Path, samples: int, ablate: bool, batch: int) -> d
 
     predicted = predict_displacements(model, data, indices, batch)
     psi = wrap(xy_angle(predicted) - xy_angle(own))
+    fit = slopes(psi, theta)[0] if np.any(theta) else None
     result = {
         "run": run.name,
         "ablated": ablate,
         "spatial": model.spatial_embedding is not None,
         "chaos_rotation_deg": chaos.rotation_deg,
         "samples": len(indices),
-        "training_fit_slope": slope(theta, psi) if np.any(theta) else None,
+        "training_fit_slope": fit[0] if fit else None,
+        "training_fit_slope_se": fit[1] if fit else None,
         "training_fit_mean_abs_error_deg": float(np.abs(wrap(psi - theta)).mean()),
     }
     if model.spatial_embedding is not None:
@@ -138,10 +173,37 @@ def measure(run: Path, store: Path, samples: int, ablate: bool, batch: int) -> d
             turned.append((delta, wrap(response - xy_angle(predicted))))
         deltas = np.concatenate([np.full(len(r), d) for d, r in turned])
         responses = np.concatenate([r for _, r in turned])
-        result["points_turned_slope"] = slope(deltas, responses)
+        [(result["points_turned_slope"], result["points_turned_slope_se"])] = slopes(
+            responses, deltas
+        )
         result["points_turned_mean_deg"] = {
             str(int(d)): float(np.mean(r)) for d, r in turned
         }  # the mean turn of the prediction per delta
+    if model.spatial_embedding is not None and chaos.translation_m > 0 and np.any(theta):
+        # Each pair takes the translation of the pair half the list away (a different episode).
+        sources = data.sources
+        donor = {p: sources[(i + len(sources) // 2) % len(sources)] for i, p in enumerate(sources)}
+        swapped = EpisodeDataset(
+            store,
+            model.processor,
+            view_pool=pool,
+            chaos=SwappedOffsets(chaos, donor),
+            augment=False,
+        )
+        theta_donor = np.array(
+            [z_angle(chaos.frame(*donor[data.locate_source(int(i))[:2]])[0]) for i in indices]
+        )
+        psi_swapped = wrap(
+            xy_angle(predict_displacements(model, swapped, indices, batch)) - xy_angle(own)
+        )
+        (own_slope, own_error), (donor_slope, donor_error) = slopes(psi_swapped, theta, theta_donor)
+        result["offsets_swapped"] = {
+            "own_rotation_slope": own_slope,
+            "own_rotation_slope_se": own_error,
+            "donor_rotation_slope": donor_slope,
+            "donor_rotation_slope_se": donor_error,
+            "mean_abs_change_deg": float(np.abs(wrap(psi_swapped - psi)).mean()),
+        }
     return result
 
 
@@ -161,12 +223,24 @@ def main() -> None:
         rows.append(measure(run, args.store, args.samples, False, args.batch))
         if args.ablate and rows[-1]["spatial"]:
             rows.append(measure(run, args.store, args.samples, True, args.batch))
-    print(f"{'run':<24} {'ablated':>7} {'fit slope':>9} {'fit err':>8} {'turn slope':>10}")
+    print(
+        f"{'run':<24} {'ablated':>7} {'fit slope':>12} {'fit err':>8} {'turn slope':>10} "
+        f"{'swapped: own':>13} {'donor':>12}"
+    )
     for r in rows:
-        fit = "-" if r["training_fit_slope"] is None else f"{r['training_fit_slope']:.2f}"
+        fit = r["training_fit_slope"]
+        fit = "-" if fit is None else f"{fit:.2f} ± {r['training_fit_slope_se']:.2f}"
         turn = f"{r['points_turned_slope']:.2f}" if "points_turned_slope" in r else "-"
+        own = donor = "-"
+        if "offsets_swapped" in r:
+            o = r["offsets_swapped"]
+            own = f"{o['own_rotation_slope']:.2f} ± {o['own_rotation_slope_se']:.2f}"
+            donor = f"{o['donor_rotation_slope']:.2f} ± {o['donor_rotation_slope_se']:.2f}"
         error = r["training_fit_mean_abs_error_deg"]
-        print(f"{r['run']:<24} {r['ablated']!s:>7} {fit:>9} {error:>7.1f}° {turn:>10}")
+        print(
+            f"{r['run']:<24} {r['ablated']!s:>7} {fit:>12} {error:>7.1f}° {turn:>10} "
+            f"{own:>13} {donor:>12}"
+        )
     if args.out:
         config = {**vars(args), "runs": [str(r) for r in args.runs], "store": str(args.store)}
         config["out"] = str(args.out)

@@ -58,17 +58,52 @@ def test_turned_points_turn_every_point_about_base_z_and_nothing_else(store):
         np.testing.assert_allclose(got.points[mask].numpy(), expected, atol=1e-5)
 
 
+def test_swapped_offsets_keep_each_pairs_rotation_and_take_the_donors_translation(store):
+    chaos = FrameChaos(rotation_deg=30, translation_m=0.5, seed=2)
+    processor = model().processor
+    plain = EpisodeDataset(store, processor, view_pool=("agentview",))
+    donor = {("ep1", "agentview"): ("ep0", "agentview"), ("ep0", "agentview"): ("ep1", "agentview")}
+    swapped = EpisodeDataset(
+        store,
+        processor,
+        view_pool=("agentview",),
+        chaos=frame_tracking.SwappedOffsets(chaos, donor),
+    )
+    q, _ = chaos.frame("ep1", "agentview")
+    _, t = chaos.frame("ep0", "agentview")
+    a, b = plain[10], swapped[10]  # ep1, step 2
+    expected_labels = swapped.normalizer.normalize(
+        chaos.actions("ep1", "agentview", store.open("ep1").actions, "rotvec")[[2, 3]]
+    )
+    np.testing.assert_allclose(b.actions.numpy(), expected_labels, atol=1e-6)
+    for want, got in zip(a.current + a.history, b.current + b.history, strict=True):
+        mask = want.point_mask
+        expected = want.points[mask].double().numpy() @ q.as_matrix().T + t
+        np.testing.assert_allclose(got.points[mask].numpy(), expected, atol=1e-4)
+
+
 def test_angles_wrap_and_the_slope_is_through_the_origin():
     np.testing.assert_allclose(frame_tracking.wrap([190.0, -190.0, 45.0]), [-170.0, 170.0, 45.0])
     np.testing.assert_allclose(frame_tracking.xy_angle(np.array([[0.0, 2.0, 5.0]])), [90.0])
-    x = np.array([-90.0, -45.0, 45.0, 90.0])
-    assert frame_tracking.slope(x, 0.5 * x) == pytest.approx(0.5)
+    rng = np.random.default_rng(0)
+    a, b = rng.uniform(-90, 90, (2, 50))
+    (sa, ea), (sb, eb) = frame_tracking.slopes(0.5 * a - 2.0 * b, a, b)
+    assert (sa, sb) == (pytest.approx(0.5), pytest.approx(-2.0))
+    assert ea < 1e-9 and eb < 1e-9  # an exact fit
+    noisy = 0.5 * a + rng.normal(0, 10, 50)
+    [(s, e)] = frame_tracking.slopes(noisy, a)
+    assert abs(s - 0.5) < 3 * e and 0.01 < e < 0.1  # the error of a 10-degree noise over 50
 
 
 def test_an_embedding_at_its_zero_start_is_not_steered_by_the_points_and_a_trained_one_is(
     store, tmp_path
 ):
-    recipe = {"view_pool": ["agentview"], "chaos_rotation_deg": 90.0, "seed": 0}
+    recipe = {
+        "view_pool": ["agentview"],
+        "chaos_rotation_deg": 90.0,
+        "chaos_translation_m": 0.5,
+        "seed": 0,
+    }
     results = {}
     for name, scale in (("fresh", 0.0), ("moved", 1.0)):
         torch.manual_seed(0)
@@ -83,8 +118,10 @@ def test_an_embedding_at_its_zero_start_is_not_steered_by_the_points_and_a_train
     fresh, moved = results["fresh"], results["moved"]
     assert fresh["samples"] == moved["samples"] == 8  # the smaller half of labels left out
     assert fresh["points_turned_slope"] == 0.0
+    assert fresh["offsets_swapped"]["mean_abs_change_deg"] == 0.0
     assert all(v == 0.0 for v in fresh["points_turned_mean_deg"].values())
     assert any(abs(v) > 0.1 for v in moved["points_turned_mean_deg"].values())
+    assert moved["offsets_swapped"]["mean_abs_change_deg"] > 0.1
     ablated = frame_tracking.measure(tmp_path / "moved", store, 16, True, 4)
     assert not ablated["spatial"] and "points_turned_slope" not in ablated
     assert ablated["training_fit_slope"] == pytest.approx(fresh["training_fit_slope"], abs=1e-4)
