@@ -18,6 +18,8 @@ translation; chaos turns the frame about base z, so that is the direction a fram
 
 Samples are spread evenly over the data; those with the smaller half of label displacements
 (waiting, grasping) are left out, since their direction is noise. Angles are in degrees.
+``--chaos-seed`` draws every pair a frame the model never trained in: the training-fit slope then
+says whether it reads a new frame, not whether it remembers its training ones.
 
     python benchmarks/frame_tracking.py outputs/experiments/spatial/runs/{3d,rgb}_level3_seed0 \
         --out benchmarks/results/frame_tracking_seed0.json
@@ -118,14 +120,18 @@ def predict_displacements(model: FourDVLA, data: EpisodeDataset, indices, batch:
     return np.concatenate(out)
 
 
-def measure(run: Path, store: Path, samples: int, ablate: bool, batch: int) -> dict:
+def measure(
+    run: Path, store: Path, samples: int, ablate: bool, batch: int, chaos_seed: int | None = None
+) -> dict:
+    """``chaos_seed``: draw the pairs' frames with this seed instead of the run's (frames the
+    model never trained in, on the same images: does it read a new frame?)."""
     model = FourDVLA.from_pretrained(run / "model", **({"spatial": False} if ablate else {}))
     model.eval()
     recipe = json.loads((run / "recipe.json").read_text())
     chaos = FrameChaos(
         recipe.get("chaos_rotation_deg", 0.0),
         recipe.get("chaos_translation_m", 0.0),
-        recipe["seed"],
+        recipe["seed"] if chaos_seed is None else chaos_seed,
     )
     pool = tuple(recipe["view_pool"])
     data = EpisodeDataset(store, model.processor, view_pool=pool, chaos=chaos, augment=False)
@@ -154,6 +160,8 @@ def measure(run: Path, store: Path, samples: int, ablate: bool, batch: int) -> d
         "ablated": ablate,
         "spatial": model.spatial_embedding is not None,
         "chaos_rotation_deg": chaos.rotation_deg,
+        "chaos_seed": chaos.seed,
+        "frames": "trained" if chaos.seed == recipe["seed"] else "held out",
         "samples": len(indices),
         "training_fit_slope": fit[0] if fit else None,
         "training_fit_slope_se": fit[1] if fit else None,
@@ -216,13 +224,16 @@ def main() -> None:
     parser.add_argument(
         "--ablate", action="store_true", help="also each 3d run with its embedding removed"
     )
+    parser.add_argument(
+        "--chaos-seed", type=int, help="frames drawn with this seed (default: the run's own)"
+    )
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
     args = parser.parse_args()
     rows = []
     for run in args.runs:
-        rows.append(measure(run, args.store, args.samples, False, args.batch))
+        rows.append(measure(run, args.store, args.samples, False, args.batch, args.chaos_seed))
         if args.ablate and rows[-1]["spatial"]:
-            rows.append(measure(run, args.store, args.samples, True, args.batch))
+            rows.append(measure(run, args.store, args.samples, True, args.batch, args.chaos_seed))
     print(
         f"{'run':<24} {'ablated':>7} {'fit slope':>12} {'fit err':>8} {'turn slope':>10} "
         f"{'swapped: own':>13} {'donor':>12}"

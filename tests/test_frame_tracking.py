@@ -122,6 +122,13 @@ def test_an_embedding_at_its_zero_start_is_not_steered_by_the_points_and_a_train
     assert all(v == 0.0 for v in fresh["points_turned_mean_deg"].values())
     assert any(abs(v) > 0.1 for v in moved["points_turned_mean_deg"].values())
     assert moved["offsets_swapped"]["mean_abs_change_deg"] > 0.1
+    held_out = frame_tracking.measure(tmp_path / "moved", store, 16, False, 4, chaos_seed=5)
+    assert (held_out["frames"], held_out["chaos_seed"], moved["frames"]) == (
+        "held out",
+        5,
+        "trained",
+    )
+    assert held_out["training_fit_slope"] != moved["training_fit_slope"]  # other frames
     ablated = frame_tracking.measure(tmp_path / "moved", store, 16, True, 4)
     assert not ablated["spatial"] and "points_turned_slope" not in ablated
     assert ablated["training_fit_slope"] == pytest.approx(fresh["training_fit_slope"], abs=1e-4)
