@@ -4,13 +4,14 @@
 # experiment's, so they serve both), the history experiment's seeds 1-2 (the arms its claims
 # rest on) and its seed 0 (every arm), then the spatial experiments' seeds (chaos with the 3d
 # models' test-time ablation, then MV-Bench; they share the recordings in
-# outputs/experiments/spatial). Finished runs are
-# skipped. Each finished run's JSON is committed as it lands (only the results folders), so an
+# outputs/experiments/spatial), and last the chaos experiment trained 3x longer (chaos-long,
+# registered after the frame-tracking diagnostic; its runs train in folders of their own).
+# Finished runs are skipped. Each finished run's JSON is committed as it lands (only the results folders), so an
 # interrupted experiment continues in a later session.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 RESULTS=(benchmarks/results/history benchmarks/results/history-budget benchmarks/results/chaos
-  benchmarks/results/mvbench)
+  benchmarks/results/mvbench benchmarks/results/chaos-long)
 commit_results() {
   local folders=()
   for folder in "${RESULTS[@]}"; do
@@ -31,6 +32,9 @@ status=0
     experiment history --seeds 0 &&
     for seed in 0 1 2; do
       experiment chaos --seeds "$seed" && experiment mvbench --seeds "$seed" || exit $?
+    done &&
+    for seed in 0 1 2; do
+      experiment chaos-long --seeds "$seed" || exit $?
     done
 } || status=$?
 commit_results

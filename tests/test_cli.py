@@ -100,7 +100,7 @@ def test_experiment_runs_the_named_protocol_into_its_folders(tmp_path, monkeypat
 
     def run(protocol, out, results, workers, ablate, seeds):
         calls.append((protocol, out, workers, ablate, seeds))
-        Path(results).mkdir()
+        Path(results).mkdir(parents=True)
         (Path(results) / "table.md").write_text("| arm | success |\n")
         return {"complete": False}
 
@@ -112,3 +112,10 @@ def test_experiment_runs_the_named_protocol_into_its_folders(tmp_path, monkeypat
         (experiments.MVBenchProtocol.quick(), "outputs/experiments/spatial-quick", 2, True, (0,))
     ]
     assert capsys.readouterr().out == f"| arm | success |\nresults: {results} (incomplete)\n"
+    # The long chaos variant shares the spatial recordings and keeps its results apart.
+    monkeypatch.setattr(experiments, "run_chaos", run)
+    monkeypatch.chdir(tmp_path)
+    assert main(["experiment", "chaos-long"]) == 0
+    protocol, out = calls[-1][:2]
+    assert (protocol, out) == (experiments.ChaosProtocol.long(), "outputs/experiments/spatial")
+    assert (tmp_path / "benchmarks" / "results" / "chaos-long" / "table.md").exists()

@@ -40,6 +40,7 @@ def experiment_command(args: argparse.Namespace) -> int:
     """The paper's experiments, resumable run by run (``fourdvla.experiments``)."""
     protocol_type, run, report = {
         "chaos": (ChaosProtocol, run_chaos, chaos.report),
+        "chaos-long": (ChaosProtocol, run_chaos, chaos.report),
         "mvbench": (MVBenchProtocol, run_mvbench, mvbench.report),
         "history": (HistoryProtocol, run_history, history.report),
         "history-budget": (HistoryProtocol, run_history, history.report),
@@ -48,6 +49,8 @@ def experiment_command(args: argparse.Namespace) -> int:
         protocol = protocol_type.quick()
     elif args.name == "history-budget":
         protocol = HistoryProtocol.budget()
+    elif args.name == "chaos-long":
+        protocol = ChaosProtocol.long()
     else:
         protocol = protocol_type()
     quick = "-quick" if args.quick else ""

@@ -251,9 +251,12 @@ def add_experiments(commands) -> None:
         "experiment",
         "experiments:experiment_command",
         help="the paper's experiments: coordinate chaos, MV-Bench, history and ablation arms; "
-        "history-budget: cheaper history tokens against the paper's",
+        "history-budget: cheaper history tokens against the paper's; chaos-long: chaos trained "
+        "3x longer",
     )
-    exp.add_argument("name", choices=("chaos", "mvbench", "history", "history-budget"))
+    exp.add_argument(
+        "name", choices=("chaos", "chaos-long", "mvbench", "history", "history-budget")
+    )
     exp.add_argument("--out", default="", help="recordings, runs and evaluations")
     exp.add_argument("--results", default="", help="one JSON per finished run, then the summary")
     exp.add_argument("--workers", type=int, default=2, help="simulator processes")

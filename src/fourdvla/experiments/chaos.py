@@ -28,6 +28,7 @@ from fourdvla.experiments.common import (
     Protocol,
     ResultsFolder,
     Run,
+    Training,
     pooled,
     run_all,
     seeds_to_run,
@@ -48,6 +49,20 @@ class ChaosProtocol(Protocol):
     def quick(cls) -> ChaosProtocol:
         """A smoke run of a few minutes (``common.QUICK``) at levels 0 and 90."""
         return cls(**QUICK, levels=(0.0, 90.0))
+
+    @classmethod
+    def long(cls) -> ChaosProtocol:
+        """``fourdvla experiment chaos-long``: the same experiment trained for 3000 steps, not
+        1000. Registered after ``benchmarks/frame_tracking.py`` found the 3D model reading its
+        frame from its points only after 1000 steps (docs/results.md); nothing else changes."""
+        return cls(training=Training(steps=3000))
+
+    def run_dir(self, name: str) -> str:
+        """The run and evaluation folder of a run: its name, with the step count for a variant
+        trained longer than the default (``long``), which shares the default's recordings and
+        so its ``out`` folder, and must not resume the default's runs."""
+        steps = self.training.steps
+        return name if steps <= Training().steps else f"{name}_steps{steps}"
 
 
 def run_name(arm: str, level: int, seed: int) -> str:
@@ -78,7 +93,8 @@ def run_chaos(
                 facts = {"arm": arm, "level": level, "rotation_deg": degrees, "seed": seed}
                 pool = protocol.recording.pool
                 ablated = spatial_ablation(name, recipe)
-                runs.append(Run(name, recipe, pool, facts, name, name, ablated))
+                folder_name = protocol.run_dir(name)
+                runs.append(Run(name, recipe, pool, facts, folder_name, folder_name, ablated))
     evaluation = protocol.evaluation
     rewrite = partial(summarise, protocol, folder)
     run_all(
