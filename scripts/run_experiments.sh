@@ -4,8 +4,9 @@
 # experiment's, so they serve both), the history experiment's seeds 1-2 (the arms its claims
 # rest on) and its seed 0 (every arm), then the spatial experiments' seeds (chaos with the 3d
 # models' test-time ablation, then MV-Bench; they share the recordings in
-# outputs/experiments/spatial), and last the chaos experiment trained 3x longer (chaos-long,
-# registered after the frame-tracking diagnostic; its runs train in folders of their own).
+# outputs/experiments/spatial), and the chaos experiment trained 3x longer (chaos-long,
+# registered after the frame-tracking diagnostic; its runs train in folders of their own): its
+# seed 0 before the spatial experiments' seed 2, its seeds 1-2 last.
 # Finished runs are skipped. Each finished run's JSON is committed as it lands (only the results folders), so an
 # interrupted experiment continues in a later session.
 set -uo pipefail
@@ -30,12 +31,12 @@ status=0
   experiment history-budget &&
     experiment history --seeds 1,2 &&
     experiment history --seeds 0 &&
-    for seed in 0 1 2; do
+    for seed in 0 1; do
       experiment chaos --seeds "$seed" && experiment mvbench --seeds "$seed" || exit $?
     done &&
-    for seed in 0 1 2; do
-      experiment chaos-long --seeds "$seed" || exit $?
-    done
+    experiment chaos-long --seeds 0 &&
+    experiment chaos --seeds 2 && experiment mvbench --seeds 2 &&
+    experiment chaos-long --seeds 1,2
 } || status=$?
 commit_results
 exit $status
