@@ -153,7 +153,8 @@ def table(protocol: ChaosProtocol, cells: dict) -> str:
             lines.append(
                 f"| {level} (±{degrees:g}°) | {arm} | {c['successes']}/{c['episodes']} = "
                 f"{c['pc_success']:.0f}% | {c['ci95'][0]:.0f}-{c['ci95'][1]:.0f}% | "
-                f"{c['seed_mean']:.0f} ± {c['seed_std']:.0f} ({c['seeds']} seeds) | "
+                f"{c['seed_mean']:.0f} ± {c['seed_std']:.0f} ({c['seeds']} seed"
+                f"{'s' if c['seeds'] != 1 else ''}) | "
                 f"{c['view_std']:.0f} |"
             )
     return "\n".join(lines) + "\n"
