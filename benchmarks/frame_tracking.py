@@ -65,9 +65,9 @@ class TurnedPoints:
 
 @dataclass(frozen=True)
 class SwappedOffsets:
-    """A run's chaos with each pair's camera poses given another pair's translation (``donor``:
-    pair -> donor pair), its own rotation kept: the 3D points of one pair carry the offset by
-    which a per-pair lookup would recognise the donor. Labels as the run's."""
+    """A run's chaos with each pair's camera poses given another pair's translation (metres, base
+    frame; ``donor``: pair -> donor pair), its own rotation kept: the 3D points of one pair carry
+    the offset by which a per-pair lookup would recognise the donor. Labels as the run's."""
 
     chaos: FrameChaos
     donor: dict[tuple[str, str], tuple[str, str]]
@@ -109,7 +109,8 @@ def slopes(y: np.ndarray, *columns: np.ndarray) -> list[tuple[float, float]]:
 
 
 def predict_displacements(model: FourDVLA, data: EpisodeDataset, indices, batch: int) -> np.ndarray:
-    """The chunk's summed predicted translation (N, 3), raw units, in the data's frame."""
+    """The chunk's summed predicted translation (N, 3) in the data's frame, in the raw action
+    units (LIBERO's OSC deltas: one scale for x and y, so the xy direction is the frame's)."""
     out = []
     with torch.no_grad():
         for start in range(0, len(indices), batch):
@@ -167,17 +168,16 @@ def measure(
         "training_fit_slope_se": fit[1] if fit else None,
         "training_fit_mean_abs_error_deg": float(np.abs(wrap(psi - theta)).mean()),
     }
+
+    def predicted_angle(frames) -> np.ndarray:
+        """The prediction's xy angle on the same samples with ``frames`` in place of the chaos."""
+        moved = EpisodeDataset(store, model.processor, view_pool=pool, chaos=frames, augment=False)
+        return xy_angle(predict_displacements(model, moved, indices, batch))
+
     if model.spatial_embedding is not None:
         turned = []
         for delta in DELTAS_DEG:
-            moved = EpisodeDataset(
-                store,
-                model.processor,
-                view_pool=pool,
-                chaos=TurnedPoints(chaos, delta),
-                augment=False,
-            )
-            response = wrap(xy_angle(predict_displacements(model, moved, indices, batch)))
+            response = predicted_angle(TurnedPoints(chaos, delta))
             turned.append((delta, wrap(response - xy_angle(predicted))))
         deltas = np.concatenate([np.full(len(r), d) for d, r in turned])
         responses = np.concatenate([r for _, r in turned])
@@ -191,19 +191,10 @@ def measure(
         # Each pair takes the translation of the pair half the list away (a different episode).
         sources = data.sources
         donor = {p: sources[(i + len(sources) // 2) % len(sources)] for i, p in enumerate(sources)}
-        swapped = EpisodeDataset(
-            store,
-            model.processor,
-            view_pool=pool,
-            chaos=SwappedOffsets(chaos, donor),
-            augment=False,
-        )
         theta_donor = np.array(
             [z_angle(chaos.frame(*donor[data.locate_source(int(i))[:2]])[0]) for i in indices]
         )
-        psi_swapped = wrap(
-            xy_angle(predict_displacements(model, swapped, indices, batch)) - xy_angle(own)
-        )
+        psi_swapped = wrap(predicted_angle(SwappedOffsets(chaos, donor)) - xy_angle(own))
         (own_slope, own_error), (donor_slope, donor_error) = slopes(psi_swapped, theta, theta_donor)
         result["offsets_swapped"] = {
             "own_rotation_slope": own_slope,
