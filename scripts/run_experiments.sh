@@ -5,8 +5,9 @@
 # rest on) and its seed 0 (every arm), then the spatial experiments' seeds (chaos with the 3d
 # models' test-time ablation, then MV-Bench; they share the recordings in
 # outputs/experiments/spatial), and the chaos experiment trained 3x longer (chaos-long,
-# registered after the frame-tracking diagnostic; its runs train in folders of their own): its
-# seed 0 before the spatial experiments' seed 2, its seeds 1-2 last.
+# registered after the frame-tracking diagnostic; its runs train in folders of their own) last.
+# The spatial experiments' seed 2 runs MV-Bench first: its in-view gap is the candidate for the
+# demo, and needs its third seed before the demo can rest on it.
 # Finished runs are skipped. Each finished run's JSON is committed as it lands (only the results folders), so an
 # interrupted experiment continues in a later session.
 set -uo pipefail
@@ -34,9 +35,8 @@ status=0
     for seed in 0 1; do
       experiment chaos --seeds "$seed" && experiment mvbench --seeds "$seed" || exit $?
     done &&
-    experiment chaos-long --seeds 0 &&
-    experiment chaos --seeds 2 && experiment mvbench --seeds 2 &&
-    experiment chaos-long --seeds 1,2
+    experiment mvbench --seeds 2 && experiment chaos --seeds 2 &&
+    experiment chaos-long --seeds 0 && experiment chaos-long --seeds 1,2
 } || status=$?
 commit_results
 exit $status
