@@ -299,7 +299,8 @@ def table(protocol: HistoryProtocol, cells: dict) -> str:
         lines.append(
             f"| {group} | {name} | {c['successes']}/{c['episodes']} = {c['pc_success']:.0f}% | "
             f"{c['ci95'][0]:.0f}-{c['ci95'][1]:.0f}% | {c['seed_mean']:.0f} ± "
-            f"{c['seed_std']:.0f} ({c['seeds']} seeds) | {c['task_std']:.0f} | {removed} | "
+            f"{c['seed_std']:.0f} ({c['seeds']} seed{'s' if c['seeds'] != 1 else ''}) | "
+            f"{c['task_std']:.0f} | {removed} | "
             f"{_percent(paper)} |"
         )
     return "\n".join(lines) + "\n"
