@@ -1,4 +1,5 @@
-"""The demo's whole loop, shrunk (`fourdvla demo --quick`): record, train, evaluate, report."""
+"""The demo's whole loop, shrunk (`fourdvla demo --quick`): record, train both arms, evaluate
+both, report; and what it refuses before recording."""
 
 import json
 import subprocess
@@ -9,76 +10,82 @@ import pytest
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
 
-def test_quick_demo_writes_a_report_and_resumes(tmp_path):
+def test_quick_demo_runs_both_arms_writes_a_report_and_resumes(tmp_path):
+    from fourdvla.experiments.common import interval
+
     out = tmp_path / "demo"
     command = [sys.executable, "-m", "fourdvla.cli", "demo", "--quick", "--out", str(out)]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    done = subprocess.run(command, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "held-out success" in done.stdout
+    assert "MV-Bench in-view" in done.stdout and "RGB-D, spatial tokens" in done.stdout
     assert "EGLError" not in done.stderr  # every GL context freed before EGL shuts down
 
     report = out / "report"
     results = json.loads((report / "results.json").read_text())
-    assert results["demonstrations"] == 3 and results["episodes"] == 1
-    assert results["recipe"]["max_steps"] == 20
-    assert set(results["timings_s"]) == {"record_s", "train_s", "eval_s"}
-    assert (report / "loss.png").stat().st_size > 1000
-    assert (report / "rollout.mp4").stat().st_size > 1000
-    assert "| **all 1** |" in (report / "success.md").read_text()
-    info = json.loads((out / "eval" / "eval_info.json").read_text())
-    assert info["protocol"]["chunk_execution"].startswith("first 4 action(s)")
-    store = json.loads(
-        subprocess.run(
-            [sys.executable, "-m", "fourdvla.cli", "data", "info", str(out / "episodes"), "--json"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
+    assert set(results["arms"]) == {"rgb", "3d"}
+    assert results["view_azimuths_deg"] == [0, 60]  # the quick recording's pool
+    for arm, cells in results["arms"].items():
+        # one held-out init state from each of the two training views, both evaluated
+        assert cells["episodes"] == 2 and set(cells["per_view"]) == {"mv_000", "mv_060"}
+        assert cells["ci95"] == pytest.approx(list(interval(cells["successes"], 2)))
+        assert (report / f"rollout_{arm}.mp4").stat().st_size > 1000
+        recipe = json.loads((out / "runs" / f"{arm}_seed0_nochaos" / "recipe.json").read_text())
+        assert recipe["model"]["spatial"] is (arm == "3d")  # the one difference between arms
+        assert recipe["view_pool"] == ["mv_000", "mv_060"]
+    assert results["gap_points"] == pytest.approx(
+        results["arms"]["3d"]["pc_success"] - results["arms"]["rgb"]["pc_success"]
     )
-    assert set(store["cameras"]) == {"agentview", "robot0_eye_in_hand"}
+    assert (report / "loss.png").stat().st_size > 1000
+    assert (report / "mvbench_polar.png").stat().st_size > 1000
+    table = (report / "table.md").read_text()
+    assert "cross-view" not in table and "| 3d |" in table and "| rgb |" in table
+    summary = json.loads((report / "summary.json").read_text())
+    assert summary["complete"] and "cross_view" not in summary["arms"]["3d"]
 
-    # A second run reuses the recordings, the trained model and the finished episodes.
-    weights = out / "run" / "model" / "model.safetensors"
-    trained, metrics = weights.stat().st_mtime_ns, (out / "run" / "metrics.jsonl").read_text()
-    episodes = (out / "eval" / "episodes.jsonl").read_text()
+    # A second run reuses the recordings, the trained models and the results.
+    weights = out / "runs" / "3d_seed0_nochaos" / "model" / "model.safetensors"
+    trained = weights.stat().st_mtime_ns
+    episodes = (out / "eval" / "mvbench_rgb_seed0" / "episodes.jsonl").read_text()
     again = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     rerun = json.loads((report / "results.json").read_text())
     assert weights.stat().st_mtime_ns == trained
-    assert (out / "run" / "metrics.jsonl").read_text() == metrics
-    assert (out / "eval" / "episodes.jsonl").read_text() == episodes
-    assert rerun["pc_success"] == results["pc_success"]
-
-
-def test_demo_refuses_an_execute_longer_than_the_chunk(tmp_path):
-    from fourdvla.demo import DemoSettings, run_demo
-
-    settings = DemoSettings.quick(out=str(tmp_path / "demo"), execute=9)
-    with pytest.raises(ValueError, match=r"execute: 9 must be in 1\.\.8"):
-        run_demo(settings, progress=False)
-    assert not (tmp_path / "demo").exists()  # refused before anything was written
+    assert (out / "eval" / "mvbench_rgb_seed0" / "episodes.jsonl").read_text() == episodes
+    assert rerun["arms"] == results["arms"]
 
 
 def test_a_quick_run_does_not_share_the_full_runs_folder():
     from fourdvla.demo import DemoSettings
 
     assert DemoSettings().out == "outputs/demo"
-    assert DemoSettings.quick().out == "outputs/demo-quick"
-    assert DemoSettings.quick(out="elsewhere").out == "elsewhere"
+    assert DemoSettings.smoke().out == "outputs/demo-quick"
+    assert DemoSettings.smoke(out="elsewhere").out == "elsewhere"
+    assert DemoSettings.smoke().quick and not DemoSettings().quick
+
+
+def test_the_demo_is_the_mvbench_experiments_in_view_half_at_one_seed():
+    from fourdvla.demo import DemoSettings
+    from fourdvla.experiments import MVBenchProtocol
+
+    demo, experiment = DemoSettings().protocol(), MVBenchProtocol()
+    assert demo.seeds == (0,) and demo.cross_views == ()
+    assert demo.arms == ("rgb", "3d")
+    # the same data, training and test as the experiment's seed 0: its runs are comparable
+    assert demo.recording == experiment.recording
+    assert demo.training == experiment.training
+    assert demo.evaluation == experiment.evaluation
 
 
 def test_a_run_folder_trained_with_another_recipe_is_refused(tmp_path):
     from fourdvla.demo import DemoSettings, run_demo
-    from fourdvla.train import get_recipe
 
-    run = tmp_path / "demo" / "run"
+    full = DemoSettings().protocol()
+    recipe = full.training.recipe(full.recording, "rgb", 0)  # the full demo's recipe
+    run = tmp_path / "demo" / "runs" / "rgb_seed0_nochaos"
     run.mkdir(parents=True)
-    full = get_recipe("demo-cpu").override(["model.spatial=true"])  # the full demo's recipe
-    (run / "recipe.json").write_text(json.dumps(full.to_dict()))
-    settings = DemoSettings.quick(out=str(tmp_path / "demo"))
-    with pytest.raises(
-        ValueError, match=r"another recipe: batch_size 32 \(now 8\), max_steps 1500 \(now 20\)"
-    ):
+    (run / "recipe.json").write_text(json.dumps(recipe.to_dict()))
+    settings = DemoSettings.smoke(out=str(tmp_path / "demo"))
+    with pytest.raises(ValueError, match=r"another recipe: batch_size 32 \(now 8\)"):
         run_demo(settings, progress=False)
     assert not (tmp_path / "demo" / "episodes").exists()  # refused before recording
 
@@ -91,6 +98,6 @@ def test_recordings_of_another_size_are_refused(tmp_path):
 
     store = EpisodeStore(tmp_path / "demo" / "episodes", create=True)
     store.write("old", make_episode(steps=3, size=(48, 64), views=("agentview",)))
-    settings = DemoSettings.quick(out=str(tmp_path / "demo"))
+    settings = DemoSettings.smoke(out=str(tmp_path / "demo"))
     with pytest.raises(ValueError, match=r"recordings at \[\(48, 64\)\].*not 128 x 128"):
         run_demo(settings, progress=False)

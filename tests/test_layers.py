@@ -27,7 +27,7 @@ ALLOWED = {
     "serve": {"calibration", "data", "geometry", "observation", "policy"},
     "client": {"serve"},
     "experiments": {"data", "eval", "model", "sim", "train"},
-    "demo": {"data", "eval", "policy", "train"},
+    "demo": {"data", "experiments", "train"},
     "calib": {"calibration", "data", "geometry", "sim"},
 }
 EXTRAS = ("sim", "train", "serve", "droid", "rlds", "h5py", "LIBERO", "robosuite", "extra")

@@ -1,16 +1,25 @@
-"""``fourdvla demo``: the whole loop on one CPU box, from scripted demonstrations to closed-loop
-success.
+"""``fourdvla demo``: why 4D-VLA exists, on one CPU box, from scripted demonstrations to
+closed-loop success of two models.
 
-1. Record scripted-expert demonstrations of one libero_spatial task (RGB-D + calibration) into an
-   episode store (reused when already there).
-2. Train the tiny 4D-VLA with the ``demo-cpu`` recipe.
-3. Evaluate it closed loop on held-out init states.
-4. Write a report folder: ``results.json``, ``loss.png``, ``success.md`` and one rollout video.
+The demo is the MV-Bench experiment's in-view half at one training seed
+(``experiments.mvbench``, seed 0, no cross views): scripted-expert trajectories of one
+libero_spatial task, each rendered from three of the MV-Bench rig's six training views, train
+two tiny models that differ only in the spatial embedding: the single-view RGB model and the
+RGB-D model with spatial vision tokens. Both are tested closed loop on held-out init states from
+all six views. With the camera changing from sample to sample, only the second knows where its
+pixels are in the robot's frame.
+
+1. Record the trajectories into an episode store (reused when already there).
+2. Train both models (the experiment's ``demo-cpu`` recipe with a view pool).
+3. Evaluate both from the six training views.
+4. Write a report folder: ``results.json`` (both arms, with 95% intervals), ``table.md``,
+   ``mvbench_polar.png``, ``loss.png`` and one rollout video per arm.
 
 Every stage resumes: the store skips recorded episodes, training continues from its latest
-checkpoint, the evaluation skips finished episodes. A quick run has its own default folder
-(``outputs/demo-quick``), and a run folder trained with another recipe, or an evaluation folder
-with another checkpoint or settings, is refused rather than reused.
+checkpoint, the evaluation skips finished episodes, and an arm whose results file is in the
+report is not run again. A quick run has its own default folder (``outputs/demo-quick``); a run
+folder trained with another recipe, or recordings of another size, are refused before anything
+is recorded.
 """
 
 from __future__ import annotations
@@ -18,59 +27,53 @@ from __future__ import annotations
 import json
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from fourdvla.data.libero import RecordJob, record_all
 from fourdvla.data.store import EpisodeStore
-from fourdvla.eval import EvalSettings, evaluate_libero
-from fourdvla.policy import check_execute
-from fourdvla.train import get_recipe, train
-from fourdvla.train.trainer import check_recipe, latest_checkpoint
+from fourdvla.experiments import MVBenchProtocol, mvbench, run_mvbench
+from fourdvla.experiments.common import LABELS, record
+from fourdvla.train.trainer import check_recipe
+
+SEED = 0  # the training seed: the demo is one seed of the experiment, which has three
 
 
 @dataclass(frozen=True)
 class DemoSettings:
-    """What the demo runs. ``quick`` shrinks everything to a smoke run of a few minutes."""
+    """Where the demo writes, with how many simulator processes; ``quick`` shrinks everything
+    to the experiments' smoke run (two trajectories, a few training steps, short episodes)."""
 
     out: str = "outputs/demo"
-    task: int = 0
-    train_states: tuple[int, ...] = tuple(range(40))
-    test_states: tuple[int, ...] = tuple(range(40, 50))
-    size: int = 128
     workers: int = 2
-    spatial: bool = True
-    train_overrides: tuple[str, ...] = ()
-    max_eval_steps: int = 0
-    execute: int = 4  # actions of each predicted chunk run open loop (1..the recipe's chunk)
+    quick: bool = False
 
     @classmethod
-    def quick(cls, **changes) -> DemoSettings:
-        base = cls(
-            out="outputs/demo-quick",  # not the full run's: its stages would reuse these
-            train_states=tuple(range(3)),
-            test_states=(40,),
-            max_eval_steps=40,
-            train_overrides=("max_steps=20", "batch_size=8", "checkpoint_every=10"),
-        )
-        return base if not changes else cls(**{**asdict(base), **changes})
+    def smoke(cls, **changes) -> DemoSettings:
+        """The quick run, in its own folder by default: its stages would reuse the full run's."""
+        return cls(**{"out": "outputs/demo-quick", **changes, "quick": True})
+
+    def protocol(self) -> MVBenchProtocol:
+        """MV-Bench in-view at one seed: the experiment's recording, training and test."""
+        base = MVBenchProtocol.quick() if self.quick else MVBenchProtocol()
+        return replace(base, seeds=(SEED,), cross_views=())
 
 
-def loss_plot(metrics: Path, path: Path) -> None:
+def loss_plot(metrics: dict[str, Path], path: Path) -> None:
+    """The training loss of each arm (``metrics``: arm -> its ``metrics.jsonl``)."""
     import matplotlib  # the sim and train extras
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line]
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    for key in ("loss", "translation", "rotation", "gripper"):
-        ax.plot([r["step"] for r in rows], [r[key] for r in rows], label=key)
+    for arm, lines in metrics.items():
+        rows = [json.loads(line) for line in lines.read_text().splitlines() if line]
+        ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], label=LABELS[arm])
     ax.set_xlabel("optimizer step")
     ax.set_ylabel("loss (normalised actions)")
     ax.set_yscale("log")
     ax.legend()
-    ax.set_title("demo-cpu training loss")
+    ax.set_title("demo: training loss")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -89,95 +92,52 @@ def _check_recordings(store: Path, size: int) -> None:
 
 
 def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
-    overrides = [*settings.train_overrides, f"model.spatial={str(settings.spatial).lower()}"]
-    recipe = get_recipe("demo-cpu").override(overrides)
-    check_execute(settings.execute, recipe.model_config().chunk)  # before recording or training
-    out = Path(settings.out)
-    run = out / ("run" if settings.spatial else "run_no_spatial")
-    check_recipe(run, recipe)  # before recording: a refused run should cost nothing
-    _check_recordings(out / "episodes", settings.size)
-
-    report = out / "report"
-    report.mkdir(parents=True, exist_ok=True)
-    timings = {}
+    """Record, train and evaluate both arms (each stage resuming), then write the report;
+    returns ``results.json``'s content."""
+    start = time.perf_counter()
+    protocol = settings.protocol()
+    out, report = Path(settings.out), Path(settings.out) / "report"
+    runs = mvbench.runs_of(protocol, (SEED,))
+    for run in runs:  # before recording: a refused run should cost nothing
+        check_recipe(out / "runs" / run.train_dir, run.recipe)
+    _check_recordings(out / "episodes", protocol.recording.size)
 
     tick = time.perf_counter()
-    store = out / "episodes"
-    jobs = [
-        RecordJob(
-            "libero_spatial",
-            settings.task,
-            i,
-            str(store),
-            cameras=recipe.model_config().views,
-            height=settings.size,
-            width=settings.size,
-        )
-        for i in settings.train_states
-    ]
-    recorded = record_all(jobs, workers=settings.workers, progress=progress)
-    failed = [r for r in recorded if r["status"] == "failed"]
-    if failed:
-        raise RuntimeError(f"recording failed: {failed[0]}")
-    timings["record_s"] = time.perf_counter() - tick
+    record(protocol.recording, out / "episodes", settings.workers, progress)
+    record_s = time.perf_counter() - tick
+    summary = run_mvbench(protocol, out, report, settings.workers, progress)
 
-    tick = time.perf_counter()
-    if not (run / "model" / "model.safetensors").exists():
-        train(recipe, store, run, resume=latest_checkpoint(run) is not None, progress=progress)
-    timings["train_s"] = time.perf_counter() - tick
-
-    tick = time.perf_counter()
-    evaluation = out / ("eval" if settings.spatial else "eval_no_spatial")
-    info = evaluate_libero(
-        EvalSettings(
-            run / "model",
-            evaluation,
-            height=settings.size,
-            width=settings.size,
-            hard_reset=False,
-            max_steps=settings.max_eval_steps,
-            execute=settings.execute,
-        ),
-        suite="libero_spatial",
-        tasks=[settings.task],
-        init_states=settings.test_states,
-        seeds=(0,),
-        workers=settings.workers,
-        progress=progress,
+    arms = {}
+    for run in runs:
+        result = json.loads((report / f"{run.name}.json").read_text())
+        cells = summary["arms"][run.facts["arm"]]["in_view"]
+        arms[run.facts["arm"]] = {
+            "successes": cells["successes"],
+            "episodes": cells["episodes"],
+            "pc_success": cells["pc_success"],
+            "ci95": cells["ci95"],
+            "per_view": cells["per_view"],
+            "train_s": result["train_s"],  # when it was trained: a resumed demo reads it back
+            "eval_s": result["eval_s"],
+        }
+        info = json.loads((out / "eval" / run.eval_dir / "eval_info.json").read_text())
+        videos = info["overall"]["video_paths"]
+        if videos:
+            shutil.copy(videos[0], report / f"rollout_{run.facts['arm']}.mp4")
+    loss_plot(
+        {r.facts["arm"]: out / "runs" / r.train_dir / "metrics.jsonl" for r in runs},
+        report / "loss.png",
     )
-    timings["eval_s"] = time.perf_counter() - tick
-    if not info["overall"]["complete"]:
-        raise RuntimeError(
-            f"evaluation incomplete: {info['overall']['n_missing']} episodes did not run "
-            f"({'; '.join(info['overall']['worker_errors']) or 'no error reported'}); "
-            "run the demo again to finish them"
-        )
-
-    suffix = "" if settings.spatial else "_no_spatial"
-    loss_plot(run / "metrics.jsonl", report / f"loss{suffix}.png")
-    videos = info["overall"]["video_paths"]
-    if videos:
-        shutil.copy(videos[0], report / f"rollout{suffix}.mp4")
-    episodes = info["per_episode"]
-    lines = ["| init state | success | steps |", "|---|---|---|"]
-    lines += [
-        f"| {e['init_state']} | {'yes' if e['success'] else 'no'} | {e['steps']} |"
-        for e in episodes
-    ]
-    lines.append(f"| **all {len(episodes)}** | **{info['overall']['pc_success']:.0f}%** | |")
-    (report / f"success{suffix}.md").write_text("\n".join(lines) + "\n")
     results = {
         "settings": asdict(settings),
-        "recipe": recipe.to_dict(),
-        "demonstrations": len(settings.train_states),
-        "demonstration_successes": sum(r.get("success", False) for r in recorded),
-        "held_out_init_states": list(settings.test_states),
-        "pc_success": info["overall"]["pc_success"],
-        "successes": sum(e["success"] for e in episodes),
-        "episodes": len(episodes),
-        "timings_s": timings,
-        "total_s": sum(timings.values()),
-        "eval_info": str((evaluation / "eval_info.json").relative_to(out)),  # the run folder's
+        "protocol_id": summary["protocol_id"],
+        "training_seed": SEED,
+        "view_azimuths_deg": list(protocol.recording.pool),
+        "held_out_init_states": list(protocol.evaluation.init_states),
+        "arms": arms,
+        "gap_points": arms["3d"]["pc_success"] - arms["rgb"]["pc_success"],
+        "record_s": record_s,
+        "total_s": time.perf_counter() - start,  # this call's: a resumed demo's is shorter
     }
-    (report / f"results{suffix}.json").write_text(json.dumps(results, indent=2))
+    (report / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     return results

@@ -17,22 +17,32 @@ from fourdvla.experiments import (
     run_history,
     run_mvbench,
 )
+from fourdvla.experiments.common import LABELS
 
 
 def demo_command(args: argparse.Namespace) -> int:
-    """Scripted demonstrations -> train the tiny 4D-VLA -> closed-loop success, on this CPU."""
-    changes = {"workers": args.workers, "spatial": not args.no_spatial}
-    if args.out:  # else the default folder of a full or a quick run
-        changes["out"] = args.out
-    settings = DemoSettings.quick(**changes) if args.quick else DemoSettings(**changes)
+    """Scripted demonstrations -> train the tiny 4D-VLA with and without its spatial tokens ->
+    closed-loop success of both from the six MV-Bench training views, on this CPU."""
+    changes = {"workers": args.workers, **({"out": args.out} if args.out else {})}
+    settings = DemoSettings.smoke(**changes) if args.quick else DemoSettings(**changes)
     results = run_demo(settings)
-    t = results["timings_s"]
+    arms = results["arms"]
+    episodes = arms["rgb"]["episodes"]
     print(
-        f"demo: {results['demonstrations']} demonstrations, held-out success "
-        f"{results['successes']}/{results['episodes']} = {results['pc_success']:.0f}% "
-        f"(record {t['record_s']:.0f} s, train {t['train_s']:.0f} s, eval {t['eval_s']:.0f} s)"
+        f"demo: MV-Bench in-view, training seed {results['training_seed']}, {episodes} "
+        f"held-out episodes per model (closed loop, from the {len(results['view_azimuths_deg'])} "
+        "training views):"
     )
-    print(f"report: {settings.out}/report")
+    for arm, cells in arms.items():
+        low, high = cells["ci95"]
+        print(
+            f"  {LABELS[arm]:<28} {cells['successes']}/{cells['episodes']} = "
+            f"{cells['pc_success']:.0f}% (95% interval {low:.0f}-{high:.0f}%)"
+        )
+    print(
+        f"report: {settings.out}/report (record {results['record_s']:.0f} s, this run "
+        f"{results['total_s']:.0f} s)"
+    )
     return 0
 
 

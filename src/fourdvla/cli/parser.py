@@ -237,14 +237,14 @@ def add_experiments(commands) -> None:
         commands,
         "demo",
         "experiments:demo_command",
-        help="record, train and evaluate a tiny 4D-VLA on CPU",
+        help="record, train and evaluate a tiny 4D-VLA with and without its spatial tokens "
+        "on CPU (MV-Bench in-view, one seed)",
     )
     demo.add_argument("--quick", action="store_true", help="a smoke run of a few minutes")
     demo.add_argument(
         "--out", help="default outputs/demo, or outputs/demo-quick with --quick (kept apart)"
     )
     demo.add_argument("--workers", type=int, default=2)
-    demo.add_argument("--no-spatial", action="store_true", help="without the 3D embedding")
 
     exp = _command(
         commands,

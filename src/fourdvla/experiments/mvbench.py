@@ -68,8 +68,20 @@ def run_mvbench(
     """Run every (arm, seed) not yet in ``results``, of ``seeds`` only if given; then summarise
     all of them."""
     folder = ResultsFolder(results, protocol, "mvbench")
+    runs = runs_of(protocol, seeds_to_run(protocol, seeds))
+    evaluation = protocol.evaluation
+    rewrite = partial(summarise, protocol, folder)
+    run_all(
+        runs, folder, protocol.recording, evaluation, Path(out), workers, progress, ablate, rewrite
+    )
+    return summarise(protocol, folder)
+
+
+def runs_of(protocol: MVBenchProtocol, seeds: tuple[int, ...]) -> list[Run]:
+    """Every (arm, seed) run; the arms train in ``runs/<arm>_seed<seed>_nochaos``, where the
+    chaos experiment's level 0 would not (its runs have a level in their names)."""
     runs = []
-    for seed in seeds_to_run(protocol, seeds):
+    for seed in seeds:
         for arm in protocol.arms:
             name = run_name(arm, seed)
             recipe = protocol.training.recipe(protocol.recording, arm, seed)
@@ -77,12 +89,7 @@ def run_mvbench(
             train_dir, eval_dir = f"{name}_nochaos", f"mvbench_{name}"
             ablated = spatial_ablation(name, recipe)
             runs.append(Run(name, recipe, protocol.views, facts, train_dir, eval_dir, ablated))
-    evaluation = protocol.evaluation
-    rewrite = partial(summarise, protocol, folder)
-    run_all(
-        runs, folder, protocol.recording, evaluation, Path(out), workers, progress, ablate, rewrite
-    )
-    return summarise(protocol, folder)
+    return runs
 
 
 def report(protocol: MVBenchProtocol, results: str | Path) -> dict:
@@ -107,10 +114,11 @@ def summarise(protocol: MVBenchProtocol, folder: ResultsFolder) -> dict:
         found = [folder.load(run_name(arm, s)) for s in protocol.seeds]
         results = [r for r in found if r is not None]
         if results:
-            arms[arm] = {
-                "in_view": pooled([_subset(r, protocol.recording.pool) for r in results]),
-                "cross_view": pooled([_subset(r, protocol.cross_views) for r in results]),
-            }
+            arms[arm] = {"in_view": pooled([_subset(r, protocol.recording.pool) for r in results])}
+            if protocol.cross_views:  # none in the demo's in-view protocol
+                arms[arm]["cross_view"] = pooled(
+                    [_subset(r, protocol.cross_views) for r in results]
+                )
     summary = {
         "experiment": "mvbench",
         "protocol_id": folder.id,
@@ -120,7 +128,7 @@ def summarise(protocol: MVBenchProtocol, folder: ResultsFolder) -> dict:
         ),
         "arms": arms,
     }
-    if {"rgb", "3d"} <= set(arms):
+    if {"rgb", "3d"} <= set(arms) and protocol.cross_views:
         summary["cross_view_gap_points"] = (
             arms["3d"]["cross_view"]["pc_success"] - arms["rgb"]["cross_view"]["pc_success"]
         )
@@ -136,6 +144,11 @@ def _cell(rates: dict, azimuth: int) -> str:
     return "-" if rate is None else f"{rate:.0f}"
 
 
+def _rates(cells: dict) -> dict:
+    """An arm's success rate per view name, in-view and cross-view together."""
+    return {v: rate for part in cells.values() for v, rate in part["per_view"].items()}
+
+
 def _average(cells: dict) -> str:
     return f"**{cells['pc_success']:.0f}** ({cells['ci95'][0]:.0f}-{cells['ci95'][1]:.0f})"
 
@@ -144,12 +157,15 @@ def table(protocol: MVBenchProtocol, arms: dict) -> str:
     """The paper's layout: success per training view and per test view, with averages (and
     their 95% intervals)."""
     pool, cross = protocol.recording.pool, protocol.cross_views
-    head = [f"{a}°" for a in pool] + ["in-view"] + [f"{a}° (Δ{TEST_AZIMUTHS[a]})" for a in cross]
-    lines = ["| arm | " + " | ".join(head) + " | cross-view |", "|---" * (len(head) + 2) + "|"]
+    head = [f"{a}°" for a in pool] + ["in-view"]
+    if cross:
+        head += [f"{a}° (Δ{TEST_AZIMUTHS[a]})" for a in cross] + ["cross-view"]
+    lines = ["| arm | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
     for arm, cells in arms.items():
-        rates = {**cells["in_view"]["per_view"], **cells["cross_view"]["per_view"]}
+        rates = _rates(cells)
         row = [_cell(rates, a) for a in pool] + [_average(cells["in_view"])]
-        row += [_cell(rates, a) for a in cross] + [_average(cells["cross_view"])]
+        if cross:
+            row += [_cell(rates, a) for a in cross] + [_average(cells["cross_view"])]
         lines.append(f"| {arm} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
@@ -164,7 +180,7 @@ def polar(protocol: MVBenchProtocol, arms: dict, path: Path) -> None:
     fig = plt.figure(figsize=(5.5, 5.5))
     ax = fig.add_subplot(projection="polar")
     for arm, cells in arms.items():
-        rates = {**cells["in_view"]["per_view"], **cells["cross_view"]["per_view"]}
+        rates = _rates(cells)
         views = sorted(protocol.views)
         theta = [np.deg2rad(a) for a in views if view_name(a) in rates]
         r = [rates[view_name(a)] for a in views if view_name(a) in rates]
