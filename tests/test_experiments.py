@@ -179,3 +179,21 @@ def test_the_long_chaos_variant_changes_only_the_steps_and_trains_in_folders_of_
     assert default.run_dir("3d_level3_seed0") == "3d_level3_seed0"
     assert ChaosProtocol.quick().run_dir("3d_level1_seed0") == "3d_level1_seed0"
     assert long.run_dir("3d_level3_seed0") == "3d_level3_seed0_steps3000"
+
+
+def test_recording_starts_no_worker_when_the_store_has_every_trajectory(tmp_path):
+    from test_data import make_episode
+
+    from fourdvla.data.store import EpisodeStore
+    from fourdvla.experiments.common import Recording, record
+
+    recording = Recording(init_states=(0, 1), pool=(0, 60), views_per_trajectory=1)
+    store_dir = tmp_path / "episodes"
+    store = EpisodeStore(store_dir, create=True)
+    first, second = (job.name for job in recording.jobs(store_dir))
+    store.write(first, make_episode(steps=3))
+    # workers=-1 is refused by the worker pool, so a call that reaches it raises
+    with pytest.raises(ValueError, match="workers: must be >= 0"):
+        record(recording, store_dir, workers=-1, progress=False)
+    store.write(second, make_episode(steps=3))
+    record(recording, store_dir, workers=-1, progress=False)  # nothing missing: no pool

@@ -25,6 +25,7 @@ import numpy as np
 from scipy.stats import binomtest
 
 from fourdvla.data.libero import RecordJob, record_all
+from fourdvla.data.store import EpisodeStore
 from fourdvla.eval import EvalSettings, evaluate_libero, evaluate_mvbench
 from fourdvla.model import FourDVLA
 from fourdvla.sim.cameras import TRAIN_AZIMUTHS, view_name
@@ -266,7 +267,13 @@ def run_all(
 
 
 def record(recording: Recording, store: Path, workers: int, progress: bool) -> None:
-    rows = record_all(recording.jobs(store), workers=workers, progress=progress)
+    """Record the trajectories the store lacks; with none lacking, no simulator worker starts
+    (every resumed experiment, and the demo, which times this stage, call it again)."""
+    recorded = EpisodeStore(store) if (store / "store.json").exists() else ()
+    jobs = [job for job in recording.jobs(store) if job.name not in recorded]
+    if not jobs:
+        return
+    rows = record_all(jobs, workers=workers, progress=progress)
     failed = [r for r in rows if r["status"] == "failed"]
     if failed:
         raise RuntimeError(f"recording failed: {failed[0]['name']}: {failed[0]['reason']}")
