@@ -4,6 +4,7 @@ import json
 import shutil
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 pytest.importorskip("libero.libero", reason="needs the sim extra")
@@ -12,7 +13,7 @@ from helpers import randomise_spatial_embedding, small_model
 
 from fourdvla.cli import main
 from fourdvla.eval import evaluate_libero, evaluate_mvbench
-from fourdvla.eval.rollout import EvalJob
+from fourdvla.eval.rollout import EvalJob, run_episode
 from fourdvla.eval.runner import EvalSettings, run_jobs
 
 
@@ -73,7 +74,7 @@ def test_one_short_episode_per_worker_and_resume(checkpoint, tmp_path):
     assert (out / "episodes.jsonl").read_text().splitlines() == new
 
 
-def test_a_crashed_episode_is_a_failure_and_the_run_goes_on(checkpoint, tmp_path):
+def test_a_crashed_episode_is_counted_apart_and_runs_again_on_resume(checkpoint, tmp_path):
     settings = EvalSettings(
         str(checkpoint), str(tmp_path), height=32, width=32, hard_reset=False, max_steps=2
     )
@@ -85,6 +86,51 @@ def test_a_crashed_episode_is_a_failure_and_the_run_goes_on(checkpoint, tmp_path
     assert not worker_errors
     assert "no_such_camera" in records[0]["error"] and not records[0]["success"]
     assert "error" not in records[1] and records[1]["steps"] == 2
+    # A crash is not a result: a resumed evaluation runs that episode again, not the other.
+    again, _ = run_jobs(jobs, settings, workers=1, progress=False)
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 3 and json.loads(lines[2])["key"] == jobs[0].key
+    assert again[1] == records[1] and "no_such_camera" in again[0]["error"]
+
+
+def test_eval_exits_1_when_an_episode_crashed_unless_allowed(tmp_path, capsys):
+    """A model that reads 5 state values gets LIBERO's 8: every step raises, every episode
+    crashes, and the command says so instead of reporting 0% success."""
+    wrong = tmp_path / "wrong_state"
+    small_model(views=("agentview",), proprio=True, proprio_dim=5).save_pretrained(wrong)
+    argv = ["eval", "libero", str(wrong), "--tasks", "0", "--seeds", "0", "--init-states", "0"]
+    argv += ["--size", "32", "--max-steps", "2", "--soft-reset"]
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 1
+    err = capsys.readouterr().err
+    assert "crashed: 1 episodes raised" in err and "proprio_dim" in err
+    info = json.loads((tmp_path / "a" / "eval_info.json").read_text())
+    assert (
+        info["overall"]["n_crashed"] == 1 and info["per_group"]["libero_spatial"]["n_crashed"] == 1
+    )
+    assert main([*argv, "--out", str(tmp_path / "b"), "--allow-crashes"]) == 0
+
+
+def test_a_proprio_model_gets_the_simulator_state(tmp_path):
+    """LIBERO's proprioceptive state reaches a model that reads it: no episode crashes, and the
+    state changes the action (the token is read)."""
+    from fourdvla.policy import FourDVLAPolicy
+    from fourdvla.sim.env import LiberoEnv
+
+    model = small_model(views=("agentview",), proprio=True)  # proprio_dim 8: LIBERO's state
+    env = LiberoEnv("libero_spatial", 0, ("agentview",), height=32, width=32, hard_reset=False)
+    try:
+        job = EvalJob("libero_spatial", 0, 0, 0, (("agentview", "agentview"),))
+        record = run_episode(env, FourDVLAPolicy(model), job, max_steps=3)
+        assert "error" not in record and record["steps"] == 3
+        obs = env.reset(0)
+        seen = {"instruction": obs["instruction"], "cameras": obs["cameras"]}
+        policy = FourDVLAPolicy(model)
+        here = policy.step({**seen, "state": obs["state"]})
+        policy.reset()
+        moved = policy.step({**seen, "state": obs["state"] + 0.5})
+        assert not np.allclose(here, moved)
+    finally:
+        env.close()
 
 
 def test_an_evaluation_whose_workers_fail_is_incomplete(checkpoint, tmp_path, capsys):

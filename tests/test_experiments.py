@@ -2,6 +2,7 @@
 closed loop, results per run, summary, table and plot; a second run skips what is done."""
 
 import dataclasses
+import hashlib
 import json
 import subprocess
 import sys
@@ -14,14 +15,15 @@ pytest.importorskip("libero.libero", reason="needs the sim extra")
 
 from fourdvla.cli import main
 from fourdvla.experiments import ChaosProtocol, MVBenchProtocol, run_chaos, run_mvbench
-from fourdvla.experiments.common import (
+from fourdvla.experiments.common import seeds_to_run
+from fourdvla.experiments.history import HistoryProtocol
+from fourdvla.experiments.results import (
     ResultsFolder,
     interval,
     pooled,
     protocol_id,
-    seeds_to_run,
+    seed_test,
 )
-from fourdvla.experiments.history import HistoryProtocol
 from fourdvla.model import FourDVLAConfig
 
 
@@ -100,10 +102,12 @@ def test_mvbench_quick_evaluates_training_and_test_views(quick):
 
 def test_pooled_statistics_against_a_direct_computation():
     runs = [
-        {"successes": 3, "episodes": 6, "per_view": {"a": [1, 3], "b": [2, 3]}},
-        {"successes": 6, "episodes": 6, "per_view": {"a": [3, 3], "b": [3, 3]}},
+        {"seed": 0, "successes": 3, "episodes": 6, "per_view": {"a": [1, 3], "b": [2, 3]}},
+        {"seed": 1, "successes": 6, "episodes": 6, "per_view": {"a": [3, 3], "b": [3, 3]}},
     ]
     cell = pooled(runs)
+    assert cell["per_seed"] == {"0": [3, 6], "1": [6, 6]} and cell["crashed"] is None
+    assert pooled([{**r, "crashed": 0} for r in runs])["crashed"] == 0
     assert (cell["successes"], cell["episodes"]) == (9, 12) and cell["pc_success"] == 75.0
     assert cell["seed_mean"] == 75.0 and cell["seed_std"] == 25.0
     assert cell["per_view"] == {"a": pytest.approx(200 / 3), "b": pytest.approx(250 / 3)}
@@ -128,11 +132,24 @@ def test_history_quick_runs_each_arm_and_tests_the_history_models_without_histor
     command += ["--out", str(out), "--results", str(results), "--workers", "0", "--ablate"]
     done = subprocess.run(command, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stderr[-3000:]
-    names = {"single_seed0", "mbs_seed0", "mbs-nohistory_seed0"}  # single has no history
+    # single has no history to remove; proprio is not a seeded arm
+    names = {"single_seed0", "mbs_seed0", "mbs-nohistory_seed0", "proprio_seed0"}
     assert {p.stem for p in results.glob("*_seed0.json")} == names
     run = json.loads((results / "mbs_seed0.json").read_text())
     assert run["group"] == "sampler (k = 3, n = 10)" and run["episodes"] == 1
-    assert set(run["per_task"]) == {"task0"}
+    assert set(run["per_task"]) == {"task0"} and run["crashed"] == 0
+    # What a claim rests on is in the results folder: the episodes, the weights' hash, the loss.
+    episodes = (results / "mbs_seed0.episodes.jsonl").read_text().splitlines()
+    assert [json.loads(e)["task"] for e in episodes] == [0]
+    weights = out / "runs" / "mbs_seed0" / "model" / "model.safetensors"
+    assert run["weights_sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
+    metrics = (out / "runs" / "mbs_seed0" / "metrics.jsonl").read_text().splitlines()
+    last = json.loads(metrics[-1])  # 4 steps: none a multiple of 10, so only the last is kept
+    assert run["losses"]["step"] == [4] and run["losses"]["loss"] == [last["loss"]]
+    assert run["machine"]["cpu_model"] and "cpu_dtype" in run["machine"]
+    # The proprioceptive arm reads LIBERO's state in closed loop: its episode runs, no crash.
+    proprio = json.loads((results / "proprio_seed0.json").read_text())
+    assert proprio["crashed"] == 0 and proprio["episodes"] == 1
     ablated = json.loads((results / "mbs-nohistory_seed0.json").read_text())
     assert ablated["arm"] == "mbs-nohistory" and ablated["episodes"] == 1
     # The arms differ in k only; the ablation is the mbs model read with k = 1.
@@ -148,7 +165,8 @@ def test_history_quick_runs_each_arm_and_tests_the_history_models_without_histor
         == load_file(out / "runs" / "mbs_seed0" / "model_nohistory" / "model.safetensors").keys()
     )
     summary = json.loads((results / "summary.json").read_text())
-    assert summary["complete"] and set(summary["cells"]) == {"single", "mbs", "mbs-nohistory"}
+    assert summary["complete"]
+    assert set(summary["cells"]) == {"single", "mbs", "mbs-nohistory", "proprio"}
     table = (results / "table.md").read_text()
     assert "| sampler (k = 3, n = 10) | single |" in table and "| 73.8 |" in table
     assert (results / "history.png").stat().st_size > 0
@@ -197,3 +215,66 @@ def test_recording_starts_no_worker_when_the_store_has_every_trajectory(tmp_path
         record(recording, store_dir, workers=-1, progress=False)
     store.write(second, make_episode(steps=3))
     record(recording, store_dir, workers=-1, progress=False)  # nothing missing: no pool
+
+
+def test_seed_level_tests_against_a_direct_computation():
+    from itertools import combinations
+
+    from scipy.stats import ttest_ind
+
+    def cell(counts):
+        return {"per_seed": {str(i): [k, 18] for i, k in enumerate(counts)}}
+
+    a, b = [16, 13, 13, 8], [9, 7, 10, 13]
+    test = seed_test(cell(a), cell(b))
+    x, y = [100 * k / 18 for k in a], [100 * k / 18 for k in b]
+    welch = ttest_ind(x, y, equal_var=False)
+    assert test["welch_p"] == pytest.approx(welch.pvalue) and test["seeds"] == [4, 4]
+    assert test["difference_points"] == pytest.approx(sum(x) / 4 - sum(y) / 4)
+    # The exact permutation p: the share of the 70 relabellings at least as far from 0.
+    pooled_rates, observed = x + y, abs(sum(x) / 4 - sum(y) / 4)
+    diffs = []
+    for chosen in combinations(range(8), 4):
+        u = [pooled_rates[i] for i in chosen]
+        v = [pooled_rates[i] for i in range(8) if i not in chosen]
+        diffs.append(abs(sum(u) / 4 - sum(v) / 4))
+    share = sum(d >= observed - 1e-9 for d in diffs) / len(diffs)
+    assert test["permutation_p"] == pytest.approx(share)
+    assert test["smallest_permutation_p"] == pytest.approx(2 / 70)
+    # Every seed alike within each arm, the arms apart: Welch's p is 0, the permutation's is
+    # its floor; one seed a side cannot be tested.
+    apart = seed_test(cell([9, 9, 9]), cell([0, 0, 0]))
+    assert apart["welch_p"] == 0.0 and apart["permutation_p"] == pytest.approx(0.1)
+    assert seed_test(cell([9]), cell([3, 4]))["welch_p"] is None
+
+
+def test_results_of_a_run_with_crashes_are_refused_and_more_seeds_keep_the_protocol(tmp_path):
+    protocol = ChaosProtocol()
+    folder = ResultsFolder(tmp_path, protocol, "chaos")
+    folder.save("rgb_level0_seed0", {"seed": 0, "successes": 1, "episodes": 2, "crashed": 0})
+    assert folder.load("rgb_level0_seed0")["crashed"] == 0
+    folder.save("3d_level0_seed0", {"seed": 0, "crashed": 2, "crash_reasons": ["ValueError: x"]})
+    with pytest.raises(ValueError, match=r"2 crashed episodes .*ValueError: x"):
+        folder.load("3d_level0_seed0")
+    # A protocol given more seeds reads the runs made under it with fewer; any other change
+    # does not.
+    more = ResultsFolder(tmp_path, dataclasses.replace(protocol, seeds=(0, 1, 2, 3)), "chaos")
+    assert more.id != folder.id and more.load("rgb_level0_seed0")["successes"] == 1
+    other = ResultsFolder(tmp_path, dataclasses.replace(protocol, levels=(0.0,)), "chaos")
+    with pytest.raises(ValueError, match="another protocol"):
+        other.load("rgb_level0_seed0")
+
+
+def test_a_crashing_evaluation_writes_no_results(tmp_path):
+    """Every episode of a model that reads 5 state values (LIBERO sends 8) raises: the run is
+    refused with the reason, not counted as 0 successes."""
+    from fourdvla.experiments.common import CrashedEpisodes, Evaluation, Recording, evaluate_run
+    from fourdvla.model import FourDVLA
+
+    checkpoint = tmp_path / "model"
+    model = FourDVLA.from_preset("tiny", views=("rig",), proprio=True, proprio_dim=5, chunk=8)
+    model.save_pretrained(checkpoint)
+    recording = Recording(init_states=(0,), pool=(0,), views_per_trajectory=1, size=32)
+    evaluation = Evaluation(init_states=(40,), max_steps=2)
+    with pytest.raises(CrashedEpisodes, match=r"1 of 1 episodes crashed \(1 x ValueError: state"):
+        evaluate_run(checkpoint, tmp_path / "eval", (0,), recording, evaluation, 0, False)

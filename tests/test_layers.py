@@ -11,6 +11,7 @@ ALLOWED = {
     "geometry": set(),
     "jobs": set(),
     "durable": set(),
+    "hardware": set(),
     "observation": {"geometry"},
     "normalize": {"observation"},
     "calibration": {"geometry", "observation"},
@@ -26,7 +27,7 @@ ALLOWED = {
     "eval": {"client", "jobs", "model", "policy", "sim"},
     "serve": {"calibration", "data", "geometry", "observation", "policy"},
     "client": {"serve"},
-    "experiments": {"data", "eval", "model", "sim", "train"},
+    "experiments": {"data", "durable", "eval", "hardware", "model", "sim", "train"},
     "demo": {"data", "experiments", "train"},
     "calib": {"calibration", "data", "geometry", "sim"},
 }

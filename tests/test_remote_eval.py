@@ -67,6 +67,25 @@ def test_in_process_and_through_the_server_act_alike(chunked):
         env.close()
 
 
+def test_a_proprio_model_behind_the_server_gets_the_state(tmp_path):
+    """The simulator's state travels to the server and is read there as in process."""
+    model = small_model(views=("agentview",), proprio=True)
+    checkpoint = tmp_path / "proprio"
+    model.save_pretrained(checkpoint)
+    env = LiberoEnv("libero_spatial", 0, ("agentview",), height=48, width=48, hard_reset=False)
+    job = EvalJob("libero_spatial", 0, 0, 0, (("agentview", "agentview"),))
+    try:
+        with served_checkpoint(model, checkpoint) as served:
+            local, remote = Logged(FourDVLAPolicy(model)), Logged(RemotePolicy(served.uri))
+            here = run_episode(env, local, job, max_steps=3)
+            there = run_episode(env, remote, job, max_steps=3)
+            remote.policy.close()
+        assert "error" not in here and "error" not in there and there["steps"] == 3
+        np.testing.assert_allclose(np.stack(remote.actions), np.stack(local.actions), atol=1e-5)
+    finally:
+        env.close()
+
+
 @pytest.mark.slow  # two evaluations, each in a worker process with its simulator: ~50 s
 def test_eval_libero_through_a_server_writes_the_same_report(chunked, tmp_path, capsys):
     model, checkpoint = chunked

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections import Counter
 
 from fourdvla.cli.args import parse_indices, rig_azimuths
 from fourdvla.eval import EvalSettings, evaluate_libero, evaluate_mvbench
@@ -26,6 +27,16 @@ def eval_command(args: argparse.Namespace) -> int:
         )
         for error in overall["worker_errors"]:
             print(f"  {error}", file=sys.stderr)
+        return 1
+    if overall["n_crashed"] and not args.allow_crashes:
+        reasons = Counter(e["error"] for e in overall["errors"])
+        print(
+            f"crashed: {overall['n_crashed']} episodes raised instead of acting (a defect, not a "
+            "failure of the model; --allow-crashes accepts them):",
+            file=sys.stderr,
+        )
+        for reason, n in reasons.most_common():
+            print(f"  {n} x {reason}", file=sys.stderr)
         return 1
     return 0
 

@@ -230,6 +230,12 @@ def add_eval(commands) -> None:
         action="store_true",
         help="render without multisampling (the fast mode: evaluate as the data was rendered)",
     )
+    ev.add_argument(
+        "--allow-crashes",
+        action="store_true",
+        help="exit 0 even when episodes crashed (raised instead of acting); by default a crash "
+        "is a defect and the command exits 1",
+    )
 
 
 def add_experiments(commands) -> None:

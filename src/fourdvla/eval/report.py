@@ -2,6 +2,7 @@
 
 ``eval_info.json`` uses the field names of LeRobot's ``lerobot-eval`` (``per_task``,
 ``per_group``, ``overall`` with ``pc_success``, ``n_episodes``, ``eval_s``, ``video_paths``), adds
+the crashed episodes (``n_crashed``, with each one's error under ``overall.errors``),
 the success per seed with its mean and standard deviation (the paper's table), and records the
 protocol actually used: suite, tasks, init states, seeds, step limits, wait steps, image
 orientation, renderer, resolution, package versions and the checkpoint's hash. Episodes that did
@@ -58,6 +59,12 @@ def _seed_stats(records: list[dict]) -> dict:
     }
 
 
+def _crashed(records: list[dict]) -> int:
+    """Episodes that raised instead of running to success or the step limit: counted among the
+    failures of ``pc_success``, and apart here, since they measure a defect, not the model."""
+    return sum("error" in r for r in records)
+
+
 def _videos(records: list[dict]) -> list[str]:
     return [r["video_path"] for r in records if "video_path" in r]
 
@@ -86,6 +93,7 @@ def summarise(
                 "successes": [r["success"] for r in rs],
                 "video_paths": _videos(rs),
                 "pc_success": _rate(rs),
+                "n_crashed": _crashed(rs),
                 **_seed_stats(rs),
             },
         }
@@ -97,6 +105,7 @@ def summarise(
             "avg_max_reward": statistics.fmean(r["max_reward"] for r in rs),
             "pc_success": _rate(rs),
             "n_episodes": len(rs),
+            "n_crashed": _crashed(rs),
             "video_paths": _videos(rs),
             **_seed_stats(rs),
         }
@@ -110,6 +119,7 @@ def summarise(
         "eval_s": eval_s,
         "eval_ep_s": eval_s / max(len(records), 1),
         "video_paths": _videos(records),
+        "n_crashed": _crashed(records),
         "errors": [{"key": r["key"], "error": r["error"]} for r in records if "error" in r],
         "complete": not missing,
         "n_missing": len(missing),
@@ -168,7 +178,7 @@ def overall_summary(info: dict) -> str:
     return (
         f"overall: {o['pc_success']:.1f}% of {o['n_episodes']} episodes "
         f"({o['pc_success_mean']:.1f} +- {o['pc_success_std']:.1f} over seeds); "
-        f"{len(o['errors'])} crashed"
+        f"{o['n_crashed']} crashed"
     )
 
 

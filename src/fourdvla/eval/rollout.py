@@ -63,6 +63,7 @@ def run_episode(env, policy, job: EvalJob, max_steps: int = 0, video_path: Path 
         seen = {
             "instruction": obs["instruction"],
             "cameras": {view: obs["cameras"][cam] for view, cam in camera_map.items()},
+            "state": obs["state"],  # proprioception: read by a model with the proprio token
         }
         obs, success, done = env.step(policy.act(seen))
         if video_path is not None:
@@ -80,7 +81,9 @@ def run_episode(env, policy, job: EvalJob, max_steps: int = 0, video_path: Path 
 
 
 def crashed_record(job: EvalJob, exc: Exception) -> dict:
-    """The record of an episode that raised: a failure, with the error and where it came from."""
+    """The record of an episode that raised: not a success, with the error and where it came
+    from. A crash says nothing of the model's skill: reports count crashes apart, and a resumed
+    evaluation runs crashed episodes again."""
     return job.record(
         False,
         0,

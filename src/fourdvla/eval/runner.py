@@ -2,8 +2,9 @@
 
 Each worker (``fourdvla.jobs``) loads the checkpoint once and keeps one simulator while the task
 and cameras stay the same. Each finished episode is appended to ``episodes.jsonl`` at once, so an
-interrupted evaluation resumes and skips what is done; an episode that crashes is recorded as a
-failure with its error and the run goes on. ``settings.json`` holds what the stored episodes
+interrupted evaluation resumes and skips what is done; an episode that crashes is recorded with
+its error and counted apart (``n_crashed``), the run goes on, and a resumed evaluation runs it
+again. ``settings.json`` holds what the stored episodes
 depend on (the checkpoint's hash, resolution, step limit, chunk execution, reset mode); resuming
 with other settings is refused. Episodes that never ran (the checkpoint failed to load, a worker
 died) are left for the next run.
@@ -182,6 +183,8 @@ def _video_path(settings: EvalSettings, job: EvalJob) -> str:
 
 
 def _stored_records(path: Path) -> dict[str, dict]:
+    """The finished episodes of ``episodes.jsonl``; a crashed episode is not finished, so a
+    re-run (after its cause is fixed) runs it again, and its later record wins."""
     done = {}
     if path.exists():
         for line in path.read_text().splitlines():
@@ -189,7 +192,10 @@ def _stored_records(path: Path) -> dict[str, dict]:
                 record = json.loads(line)
             except json.JSONDecodeError:  # a line cut by a crash: run that episode again
                 continue
-            done[record["key"]] = record
+            if "error" in record:
+                done.pop(record["key"], None)
+            else:
+                done[record["key"]] = record
     return done
 
 

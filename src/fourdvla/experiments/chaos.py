@@ -26,14 +26,19 @@ from fourdvla.experiments.common import (
     LABELS,
     QUICK,
     Protocol,
-    ResultsFolder,
     Run,
     Training,
-    pooled,
     run_all,
     seeds_to_run,
     shown_arms,
     spatial_ablation,
+)
+from fourdvla.experiments.results import (
+    ResultsFolder,
+    crashes,
+    pooled,
+    seed_test,
+    tests_table,
 )
 
 
@@ -92,9 +97,9 @@ def run_chaos(
                 )
                 facts = {"arm": arm, "level": level, "rotation_deg": degrees, "seed": seed}
                 pool = protocol.recording.pool
-                ablated = spatial_ablation(name, recipe)
                 folder_name = protocol.run_dir(name)
-                runs.append(Run(name, recipe, pool, facts, folder_name, folder_name, ablated))
+                ablation = spatial_ablation(name, recipe)
+                runs.append(Run(name, recipe, pool, facts, folder_name, folder_name, **ablation))
     evaluation = protocol.evaluation
     rewrite = partial(summarise, protocol, folder)
     run_all(
@@ -131,31 +136,46 @@ def summarise(protocol: ChaosProtocol, folder: ResultsFolder) -> dict:
             for level in range(len(protocol.levels))
         ),
         "cells": cells,
+        "tests": comparisons(protocol, cells),
     }
     folder.root.mkdir(parents=True, exist_ok=True)
     (folder.root / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (folder.root / "table.md").write_text(table(protocol, cells))
+    tests = tests_table(summary["tests"])
+    (folder.root / "table.md").write_text(table(protocol, cells) + "\n" + tests)
     plot(protocol, cells, folder.root / "chaos.png")
     return summary
 
 
+def comparisons(protocol: ChaosProtocol, cells: dict) -> dict[str, dict]:
+    """The seed-level tests at each level: the 3D arm against the RGB arm, and against itself
+    with its embedding removed."""
+    tests = {}
+    for level, degrees in enumerate(protocol.levels):
+        for a, b in (("3d", "rgb"), ("3d", ABLATED)):
+            if f"{a}/{level}" in cells and f"{b}/{level}" in cells:
+                name = f"level {level} (±{degrees:g}°): {a} - {b}"
+                tests[name] = seed_test(cells[f"{a}/{level}"], cells[f"{b}/{level}"])
+    return tests
+
+
 def table(protocol: ChaosProtocol, cells: dict) -> str:
     lines = [
-        "| level (z rotation) | arm | success | 95% interval | seeds: mean ± sd | views: sd |",
-        "|---|---|---|---|---|---|",
+        "| level (z rotation) | arm | success | 95% interval | seeds: mean ± sd | views: sd | "
+        "crashed |",
+        "|---|---|---|---|---|---|---|",
     ]
     for level, degrees in enumerate(protocol.levels):
         for arm in shown_arms(protocol.arms, cells):
             c = cells.get(f"{arm}/{level}")
             if c is None:
-                lines.append(f"| {level} (±{degrees:g}°) | {arm} | not run | | | |")
+                lines.append(f"| {level} (±{degrees:g}°) | {arm} | not run | | | | |")
                 continue
             lines.append(
                 f"| {level} (±{degrees:g}°) | {arm} | {c['successes']}/{c['episodes']} = "
                 f"{c['pc_success']:.0f}% | {c['ci95'][0]:.0f}-{c['ci95'][1]:.0f}% | "
                 f"{c['seed_mean']:.0f} ± {c['seed_std']:.0f} ({c['seeds']} seed"
                 f"{'s' if c['seeds'] != 1 else ''}) | "
-                f"{c['view_std']:.0f} |"
+                f"{c['view_std']:.0f} | {crashes(c)} |"
             )
     return "\n".join(lines) + "\n"
 

@@ -12,21 +12,18 @@ be committed as they land so an experiment can finish on another machine.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
-import platform
 import time
+from collections import Counter
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
-
-import numpy as np
-from scipy.stats import binomtest
 
 from fourdvla.data.libero import RecordJob, record_all
 from fourdvla.data.store import EpisodeStore
 from fourdvla.eval import EvalSettings, evaluate_libero, evaluate_mvbench
+from fourdvla.eval.runner import checkpoint_hash
+from fourdvla.experiments.results import ResultsFolder
 from fourdvla.model import FourDVLA
 from fourdvla.sim.cameras import TRAIN_AZIMUTHS, view_name
 from fourdvla.train import Recipe, get_recipe, train
@@ -152,20 +149,6 @@ def seeds_to_run(protocol: Protocol, seeds: tuple[int, ...] | None) -> tuple[int
     return tuple(s for s in protocol.seeds if s in seeds)
 
 
-def protocol_id(protocol) -> str:
-    """A short hash of a protocol: results made under another protocol are never mixed in."""
-    text = json.dumps(asdict(protocol), sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:12]
-
-
-def machine() -> dict:
-    return {
-        "platform": platform.platform(),
-        "cpus": os.cpu_count(),
-        "python": platform.python_version(),
-    }
-
-
 ABLATED = "3d-ablated"  # the 3d arm's models tested without their spatial embedding
 
 
@@ -183,9 +166,9 @@ class Run:
     in ``out/eval/<eval_dir>`` from ``azimuths`` (rig views), or, when None, from the model's
     own LIBERO cameras on every task of the recording; ``facts`` go into its results file.
 
-    A run may have an ``ablated`` results name: the same model tested after ``ablate`` turned
-    its checkpoint into one without an input (the spatial embedding, the history): does the
-    model use that input at all?"""
+    A run may have an ``ablated`` results name and arm: the same model tested after ``ablate``
+    turned its checkpoint into one without an input (the spatial embedding, the history): does
+    the model use that input at all?"""
 
     name: str
     recipe: Recipe
@@ -195,12 +178,15 @@ class Run:
     eval_dir: str
     ablated: str | None = None
     ablate: Callable[[Path], Path] = without_spatial_embedding
+    ablated_arm: str | None = None
 
 
-def spatial_ablation(name: str, recipe: Recipe) -> str | None:
-    """The ablated results name of a spatial-arm run (``3d_level0_seed1`` ->
-    ``3d-ablated_level0_seed1``); None for a run without the embedding."""
-    return f"{ABLATED}_{name.split('_', 1)[1]}" if recipe.model["spatial"] else None
+def spatial_ablation(name: str, recipe: Recipe) -> dict:
+    """The ablation fields of a spatial-arm run (``3d_level0_seed1`` -> results name
+    ``3d-ablated_level0_seed1``, arm ``3d-ablated``); none for a run without the embedding."""
+    if not recipe.model["spatial"]:
+        return {}
+    return {"ablated": f"{ABLATED}_{name.split('_', 1)[1]}", "ablated_arm": ABLATED}
 
 
 LABELS = {
@@ -230,14 +216,16 @@ def run_all(
     """Record (once), train and evaluate every run whose results file is not there yet; with
     ``ablate``, also test each run's ablated model (``Run.ablate``), where it has one.
     ``on_result`` runs after each results file is written (the summary is rewritten, so a
-    part-run reads too)."""
+    part-run reads too). A run with a crashed episode raises ``CrashedEpisodes`` and writes no
+    results file."""
     todo = [r for r in runs if folder.load(r.name) is None]
     if todo:
         record(recording, out / "episodes", workers, progress)
     for run in todo:
-        train_s = train_run(run.recipe, out / "episodes", out / "runs" / run.train_dir, progress)
-        counts = evaluate_run(
-            out / "runs" / run.train_dir / "model",
+        run_dir = out / "runs" / run.train_dir
+        train_s = train_run(run.recipe, out / "episodes", run_dir, progress)
+        counts, episodes = evaluate_run(
+            run_dir / "model",
             out / "eval" / run.eval_dir,
             run.azimuths,
             recording,
@@ -245,7 +233,8 @@ def run_all(
             workers,
             progress,
         )
-        folder.save(run.name, {**run.facts, "train_s": train_s} | counts)
+        facts = {**run.facts, "train_s": train_s, **training_facts(run_dir)}
+        folder.save(run.name, facts | counts, episodes)
         on_result()
         if progress:
             print(f"{run.name}: {counts['successes']}/{counts['episodes']}")
@@ -253,7 +242,7 @@ def run_all(
         if run.ablated is None or folder.load(run.ablated) is not None:
             continue
         ablated_model = run.ablate(out / "runs" / run.train_dir / "model")
-        counts = evaluate_run(
+        counts, episodes = evaluate_run(
             ablated_model,
             out / "eval" / f"{run.eval_dir}_{ablated_model.name.removeprefix('model_')}",
             run.azimuths,
@@ -262,8 +251,40 @@ def run_all(
             workers,
             progress,
         )
-        folder.save(run.ablated, {**run.facts, "arm": run.ablated.split("_")[0]} | counts)
+        facts = {
+            **run.facts,
+            "arm": run.ablated_arm,
+            "weights_sha256": checkpoint_hash(ablated_model),
+        }
+        folder.save(run.ablated, facts | counts, episodes)
         on_result()
+
+
+def training_facts(run_dir: Path) -> dict:
+    """What a results file keeps of a training run: its weights' sha256 (same bytes, same
+    model) and its loss curve (every logged term, every ``LOSS_EVERY``-th step and the last)."""
+    return {
+        "weights_sha256": checkpoint_hash(run_dir / "model"),
+        "losses": loss_curve(run_dir / "metrics.jsonl"),
+    }
+
+
+LOSS_EVERY = 10
+
+
+def loss_curve(metrics: Path, every: int = LOSS_EVERY) -> dict[str, list[float]]:
+    """A run's ``metrics.jsonl`` as columns (``step``, ``loss`` and each loss term), every
+    ``every``-th step and the last."""
+    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+    kept = [r for i, r in enumerate(rows) if r["step"] % every == 0 or i == len(rows) - 1]
+    skip = {"epoch", "lr", "samples_per_s"}
+    names = [k for k in kept[0] if k not in skip] if kept else []
+    return {name: [r.get(name) for r in kept] for name in names}
+
+
+class CrashedEpisodes(RuntimeError):
+    """An evaluation in which episodes crashed (raised instead of acting): its results are not a
+    measurement of the model, so no results file is written."""
 
 
 def record(recording: Recording, store: Path, workers: int, progress: bool) -> None:
@@ -299,9 +320,11 @@ def evaluate_run(
     evaluation: Evaluation,
     workers: int,
     progress: bool,
-) -> dict:
+) -> tuple[dict, list[dict]]:
     """Evaluate a checkpoint from ``azimuths`` (rig views; None: the model's own cameras on the
-    recording's tasks); returns its counts per view (``per_view``) or per task (``per_task``)."""
+    recording's tasks). Returns its counts per view (``per_view``) or per task (``per_task``)
+    with ``crashed`` (0), and the per-episode records; raises ``CrashedEpisodes`` when any
+    episode crashed (a re-run, after the cause is fixed, runs those episodes again)."""
     settings = EvalSettings(
         checkpoint,
         out,
@@ -323,89 +346,33 @@ def evaluate_run(
             f"not run ({'; '.join(info['overall']['worker_errors']) or 'no error reported'}); "
             "run the experiment again to finish them"
         )
+    crashed = [e for e in info["per_episode"] if "error" in e]
+    if crashed:
+        reasons = Counter(e["error"] for e in crashed)
+        raise CrashedEpisodes(
+            f"evaluation of {checkpoint}: {len(crashed)} of {len(info['per_episode'])} episodes "
+            f"crashed ({'; '.join(f'{n} x {r}' for r, n in reasons.items())}); no results file "
+            "is written: fix the cause and run the experiment again (it re-runs those episodes)"
+        )
     groups: dict[str, list[int]] = {}
     for episode in info["per_episode"]:
         group = episode["group"] if azimuths is not None else f"task{episode['task']}"
         counts = groups.setdefault(group, [0, 0])
         counts[0] += int(episode["success"])
         counts[1] += 1
-    return {
+    counts = {
         "successes": sum(k for k, _ in groups.values()),
         "episodes": sum(n for _, n in groups.values()),
+        "crashed": 0,
         "per_view" if azimuths is not None else "per_task": groups,
         "eval_s": info["overall"]["eval_s"],
     }
+    return counts, [episode_record(e) for e in info["per_episode"]]
 
 
-def interval(successes: int, episodes: int) -> tuple[float, float]:
-    """The exact (Clopper-Pearson) 95% binomial interval of a success rate, in percent."""
-    if episodes == 0:
-        return (float("nan"), float("nan"))
-    ci = binomtest(successes, episodes).proportion_ci(confidence_level=0.95, method="exact")
-    return (100 * ci.low, 100 * ci.high)
+EPISODE_FIELDS = ("key", "group", "task", "init_state", "seed", "success", "steps", "episode_s")
 
 
-def pooled(results: list[dict], by: str = "view") -> dict:
-    """Success over several runs' episodes: the pooled rate with its interval, and the spread of
-    the per-seed rates and of the rates per view (or per ``by``: "task"), in percent."""
-    k = sum(r["successes"] for r in results)
-    n = sum(r["episodes"] for r in results)
-    seeds = [100 * r["successes"] / r["episodes"] for r in results if r["episodes"]]
-    views: dict[str, list[int]] = {}
-    for r in results:
-        for view, (vk, vn) in r[f"per_{by}"].items():
-            total = views.setdefault(view, [0, 0])
-            total[0] += vk
-            total[1] += vn
-    view_rates = {v: 100 * vk / vn for v, (vk, vn) in sorted(views.items()) if vn}
-    low, high = interval(k, n)
-    return {
-        "successes": k,
-        "episodes": n,
-        "pc_success": 100 * k / n if n else float("nan"),
-        "ci95": [low, high],
-        "seeds": len(results),
-        "seed_mean": float(np.mean(seeds)) if seeds else float("nan"),
-        "seed_std": float(np.std(seeds)) if seeds else float("nan"),
-        f"per_{by}": view_rates,
-        f"{by}_std": float(np.std(list(view_rates.values()))) if view_rates else float("nan"),
-    }
-
-
-class ResultsFolder:
-    """One JSON per finished run under ``root``, all made under one protocol."""
-
-    def __init__(self, root: str | Path, protocol, experiment: str):
-        self.root = Path(root)
-        self.protocol, self.experiment = protocol, experiment
-        self.id = protocol_id(protocol)
-
-    def path(self, run: str) -> Path:
-        return self.root / f"{run}.json"
-
-    def load(self, run: str) -> dict | None:
-        path = self.path(run)
-        if not path.exists():
-            return None
-        result = json.loads(path.read_text())
-        if result.get("protocol_id") != self.id:
-            raise ValueError(
-                f"results: {path} was made under another protocol ({result.get('protocol_id')}, "
-                f"now {self.id}); move it away or use another --results folder"
-            )
-        return result
-
-    def save(self, run: str, result: dict) -> dict:
-        result = {
-            "experiment": self.experiment,
-            "run": run,
-            "protocol_id": self.id,
-            "protocol": asdict(self.protocol),
-            "machine": machine(),
-            **result,
-        }
-        self.root.mkdir(parents=True, exist_ok=True)
-        tmp = self.path(run).with_suffix(".json.partial")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        os.replace(tmp, self.path(run))
-        return result
+def episode_record(episode: dict) -> dict:
+    """What a results folder keeps of one episode (``eval_info.json``'s record, less its paths)."""
+    return {k: episode[k] for k in EPISODE_FIELDS if k in episode}

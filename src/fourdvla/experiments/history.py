@@ -30,12 +30,17 @@ from fourdvla.data.libero import RecordJob
 from fourdvla.experiments.common import (
     SUITE,
     Evaluation,
-    ResultsFolder,
     Run,
     Training,
-    pooled,
     run_all,
     seeds_to_run,
+)
+from fourdvla.experiments.results import (
+    ResultsFolder,
+    crashes,
+    pooled,
+    seed_test,
+    tests_table,
 )
 from fourdvla.model import FourDVLA
 from fourdvla.train import get_recipe
@@ -153,12 +158,12 @@ class HistoryProtocol:
     @classmethod
     def quick(cls) -> HistoryProtocol:
         """A smoke run of a few minutes: two trajectories of one task, a few training steps, one
-        short episode, the single-frame and MBS arms, one seed."""
+        short episode, the single-frame, MBS and proprioceptive arms, one seed."""
         return cls(
             recording=LiberoRecording(tasks=(0,), init_states=(0, 1)),
             training=Training(steps=4, batch_size=8, checkpoint_every=2),
             evaluation=Evaluation(init_states=(40,), max_steps=8),
-            arms=tuple(a for a in ARMS if a.name in ("single", "mbs")),
+            arms=tuple(a for a in ARMS if a.name in ("single", "mbs", "proprio")),
             seeded=("single", "mbs"),
             seeds=(0,),
         )
@@ -203,8 +208,13 @@ def runs_of(protocol: HistoryProtocol, seeds: tuple[int, ...] | None = None) -> 
             # The ablation answers "is the history used?" where a claim rests on it: the seeded
             # arms that read history (each ablation costs an evaluation).
             tested = arm.name in protocol.seeded and recipe.model["num_frames"] > 1
-            ablated = run_name(f"{arm.name}-{NO_HISTORY}", seed) if tested else None
-            runs.append(Run(name, recipe, None, facts, name, name, ablated, without_history))
+            ablation = {}
+            if tested:
+                ablated_arm = f"{arm.name}-{NO_HISTORY}"
+                ablation = {"ablated": run_name(ablated_arm, seed), "ablated_arm": ablated_arm}
+            runs.append(
+                Run(name, recipe, None, facts, name, name, ablate=without_history, **ablation)
+            )
     return runs
 
 
@@ -258,12 +268,29 @@ def summarise(protocol: HistoryProtocol, folder: ResultsFolder) -> dict:
         "protocol_id": folder.id,
         "complete": all(cells.get(a, {}).get("seeds") == n for a, n in expected.items()),
         "cells": cells,
+        "tests": comparisons(protocol, cells),
     }
     folder.root.mkdir(parents=True, exist_ok=True)
     (folder.root / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (folder.root / "table.md").write_text(table(protocol, cells))
+    tests = tests_table(summary["tests"])
+    (folder.root / "table.md").write_text(table(protocol, cells) + "\n" + tests)
     plot(protocol, cells, folder.root / "history.png")
     return summary
+
+
+def comparisons(protocol: HistoryProtocol, cells: dict) -> dict[str, dict]:
+    """The seed-level tests the claims rest on: every other seeded arm against the base arm
+    (MBS), and each seeded history arm against itself with its history removed."""
+    base = next((a.name for a in protocol.arms if not a.overrides), None)
+    tests = {}
+    for name in protocol.seeded:
+        if name != base and {name, base} <= set(cells):
+            tests[f"{base} - {name}"] = seed_test(cells[base], cells[name])
+    for name in protocol.seeded:
+        ablated = f"{name}-{NO_HISTORY}"
+        if {name, ablated} <= set(cells):
+            tests[f"{name} - {ablated}"] = seed_test(cells[name], cells[ablated])
+    return tests
 
 
 def _rows(protocol: HistoryProtocol):
@@ -286,13 +313,13 @@ def _percent(value: float | None) -> str:
 def table(protocol: HistoryProtocol, cells: dict) -> str:
     lines = [
         "| group | arm | success | 95% interval | seeds: mean ± sd | tasks: sd | "
-        "history removed at test | paper |",
-        "|---|---|---|---|---|---|---|---|",
+        "history removed at test | crashed | paper |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for group, name, paper in _rows(protocol):
         c = cells.get(name)
         if c is None:
-            lines.append(f"| {group} | {name} | not run | | | | | {_percent(paper)} |")
+            lines.append(f"| {group} | {name} | not run | | | | | | {_percent(paper)} |")
             continue
         ablated = cells.get(f"{name}-{NO_HISTORY}")
         removed = "" if ablated is None else f"{ablated['successes']}/{ablated['episodes']}"
@@ -300,7 +327,7 @@ def table(protocol: HistoryProtocol, cells: dict) -> str:
             f"| {group} | {name} | {c['successes']}/{c['episodes']} = {c['pc_success']:.0f}% | "
             f"{c['ci95'][0]:.0f}-{c['ci95'][1]:.0f}% | {c['seed_mean']:.0f} ± "
             f"{c['seed_std']:.0f} ({c['seeds']} seed{'s' if c['seeds'] != 1 else ''}) | "
-            f"{c['task_std']:.0f} | {removed} | "
+            f"{c['task_std']:.0f} | {removed} | {crashes(c)} | "
             f"{_percent(paper)} |"
         )
     return "\n".join(lines) + "\n"

@@ -25,12 +25,17 @@ from fourdvla.experiments.common import (
     LABELS,
     QUICK,
     Protocol,
-    ResultsFolder,
     Run,
-    pooled,
     run_all,
     seeds_to_run,
     spatial_ablation,
+)
+from fourdvla.experiments.results import (
+    ResultsFolder,
+    crashes,
+    pooled,
+    seed_test,
+    tests_table,
 )
 from fourdvla.sim.cameras import TEST_AZIMUTHS, view_name
 
@@ -41,6 +46,9 @@ class MVBenchProtocol(Protocol):
     with them and the ``cross_views``."""
 
     cross_views: tuple[int, ...] = tuple(TEST_AZIMUTHS)
+    # Seeds 3 and 4 were added after seeds 0-2 had run: three seeds could not settle the in-view
+    # gap at the seed level (the seed list is not part of the protocol id; a seed is a run).
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
 
     @classmethod
     def quick(cls) -> MVBenchProtocol:
@@ -87,8 +95,8 @@ def runs_of(protocol: MVBenchProtocol, seeds: tuple[int, ...]) -> list[Run]:
             recipe = protocol.training.recipe(protocol.recording, arm, seed)
             facts = {"arm": arm, "seed": seed}
             train_dir, eval_dir = f"{name}_nochaos", f"mvbench_{name}"
-            ablated = spatial_ablation(name, recipe)
-            runs.append(Run(name, recipe, protocol.views, facts, train_dir, eval_dir, ablated))
+            ablation = spatial_ablation(name, recipe)
+            runs.append(Run(name, recipe, protocol.views, facts, train_dir, eval_dir, **ablation))
     return runs
 
 
@@ -102,6 +110,8 @@ def _subset(result: dict, azimuths) -> dict:
     names = {view_name(a) for a in azimuths}
     per_view = {v: c for v, c in result["per_view"].items() if v in names}
     return {
+        "seed": result["seed"],
+        "crashed": result.get("crashed"),
         "successes": sum(k for k, _ in per_view.values()),
         "episodes": sum(n for _, n in per_view.values()),
         "per_view": per_view,
@@ -127,6 +137,7 @@ def summarise(protocol: MVBenchProtocol, folder: ResultsFolder) -> dict:
             for arm in protocol.arms
         ),
         "arms": arms,
+        "tests": comparisons(arms),
     }
     if {"rgb", "3d"} <= set(arms) and protocol.cross_views:
         summary["cross_view_gap_points"] = (
@@ -134,9 +145,24 @@ def summarise(protocol: MVBenchProtocol, folder: ResultsFolder) -> dict:
         )
     folder.root.mkdir(parents=True, exist_ok=True)
     (folder.root / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (folder.root / "table.md").write_text(table(protocol, arms))
+    (folder.root / "table.md").write_text(
+        table(protocol, arms) + "\n" + tests_table(summary["tests"])
+    )
     polar(protocol, arms, folder.root / "mvbench_polar.png")
     return summary
+
+
+def comparisons(arms: dict) -> dict[str, dict]:
+    """The seed-level tests the experiment's claims rest on: the 3D arm against the RGB arm in
+    each part, and against itself with its embedding removed."""
+    tests = {}
+    for part in ("in_view", "cross_view"):
+        for a, b in (("3d", "rgb"), ("3d", ABLATED)):
+            if part in arms.get(a, {}) and part in arms.get(b, {}):
+                tests[f"{a} - {b}, {part.replace('_', '-')}"] = seed_test(
+                    arms[a][part], arms[b][part]
+                )
+    return tests
 
 
 def _cell(rates: dict, azimuth: int) -> str:
@@ -160,14 +186,22 @@ def table(protocol: MVBenchProtocol, arms: dict) -> str:
     head = [f"{a}°" for a in pool] + ["in-view"]
     if cross:
         head += [f"{a}° (Δ{TEST_AZIMUTHS[a]})" for a in cross] + ["cross-view"]
+    head.append("crashed")
     lines = ["| arm | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
     for arm, cells in arms.items():
         rates = _rates(cells)
         row = [_cell(rates, a) for a in pool] + [_average(cells["in_view"])]
         if cross:
             row += [_cell(rates, a) for a in cross] + [_average(cells["cross_view"])]
+        row.append(crashes(cells["in_view"]) if not cross else _crashed(cells))
         lines.append(f"| {arm} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _crashed(cells: dict) -> str:
+    """Crashed episodes of both parts (``n/r``: a run predates crash counting)."""
+    counts = [cells[part].get("crashed") for part in ("in_view", "cross_view")]
+    return "n/r" if None in counts else str(sum(counts))
 
 
 def polar(protocol: MVBenchProtocol, arms: dict, path: Path) -> None:

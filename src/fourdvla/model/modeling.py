@@ -23,8 +23,9 @@ the 1B architecture).
 
 from __future__ import annotations
 
+import hashlib
 import math
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,6 +49,25 @@ from fourdvla.model.processor import FourDVLAInputs, FourDVLAProcessor
 from fourdvla.model.proprio import ProprioEmbedding
 from fourdvla.model.tokenizer import build_offline_tokenizer
 from fourdvla.normalize import ActionNormalizer
+
+
+@contextmanager
+def _own_draws(part: str):
+    """Build one 4D part on random draws of its own: torch's global generator is forked, seeded
+    from its current state and the part's name, and restored afterwards, as if the part had
+    drawn nothing. The part's init still follows the seed set before the model was built."""
+    base = int(torch.randint(2**62, (1,), generator=_peek_generator(), device="cpu"))
+    with torch.random.fork_rng(devices=[]):
+        digest = hashlib.sha256(f"{base}:{part}".encode()).digest()
+        torch.manual_seed(int.from_bytes(digest[:8], "little") & (2**63 - 1))
+        yield
+
+
+def _peek_generator() -> torch.Generator:
+    """A copy of torch's global CPU generator: drawing from it leaves the global one as it was."""
+    generator = torch.Generator()
+    generator.set_state(torch.random.get_rng_state())
+    return generator
 
 
 class SpatialEmbedding(nn.Module):
@@ -133,23 +153,33 @@ class FourDVLA(nn.Module):
         self.processor = processor
         vision_dim = vlm.config.vision_config.hidden_size
         text_dim = vlm.config.text_config.hidden_size
-        self.spatial_embedding = (
-            SpatialEmbedding(vision_dim, config.spatial_hidden, config.fourier_bands)
-            if config.spatial
-            else None
-        )
-        self.temporal_encoding = (
-            TemporalEncoding(config.temporal, text_dim, config.window, config.max_timestep)
-            if config.temporal != "none"
-            else None
-        )
         heads = vlm.config.text_config.num_attention_heads
-        self.history_compressor = history_compressor(config, text_dim, heads)
-        self.action_query = nn.Parameter(torch.randn(text_dim) * 0.02)
-        self.action_head = build_action_head(config, text_dim, processor.tokenizer.vocab_size)
-        self.proprio_embedding = (
-            ProprioEmbedding(config.proprio_dim, text_dim) if config.proprio else None
-        )
+        # Each 4D part draws its init from a generator of its own (``_own_draws``), so a part
+        # that one configuration has and another lacks (the spatial embedding of the 3D arm, a
+        # temporal table, a compressor) leaves every other part's init unchanged: two arms of
+        # one seed start from the same weights in everything they share.
+        with _own_draws("spatial_embedding"):
+            self.spatial_embedding = (
+                SpatialEmbedding(vision_dim, config.spatial_hidden, config.fourier_bands)
+                if config.spatial
+                else None
+            )
+        with _own_draws("temporal_encoding"):
+            self.temporal_encoding = (
+                TemporalEncoding(config.temporal, text_dim, config.window, config.max_timestep)
+                if config.temporal != "none"
+                else None
+            )
+        with _own_draws("history_compressor"):
+            self.history_compressor = history_compressor(config, text_dim, heads)
+        with _own_draws("action_query"):
+            self.action_query = nn.Parameter(torch.randn(text_dim) * 0.02)
+        with _own_draws("action_head"):
+            self.action_head = build_action_head(config, text_dim, processor.tokenizer.vocab_size)
+        with _own_draws("proprio_embedding"):
+            self.proprio_embedding = (
+                ProprioEmbedding(config.proprio_dim, text_dim) if config.proprio else None
+            )
         dtype = next(vlm.parameters()).dtype
         for module in (
             self.spatial_embedding,
