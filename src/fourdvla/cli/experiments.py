@@ -64,7 +64,7 @@ def experiment_command(args: argparse.Namespace) -> int:
     else:
         protocol = protocol_type()
     quick = "-quick" if args.quick else ""
-    results = args.results or f"benchmarks/results/{args.name}{quick}"
+    results = args.results or f"results/{args.name}{quick}"
     # chaos and mvbench share their data, as the two history experiments do theirs
     store = "history" if args.name.startswith("history") else "spatial"
     out = args.out or f"outputs/experiments/{store}{quick}"
