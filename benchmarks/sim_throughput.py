@@ -1,45 +1,49 @@
 """LIBERO simulation throughput: control steps per second with 0-3 rendered cameras and 1 or 2
-worker processes, side by side in one run.
+worker processes, and the three render modes against each other, side by side in one run.
 
 Each worker builds its own ``LiberoEnv`` (libero_spatial task 0; cameras agentview,
 robot0_eye_in_hand and the MV-Bench view mv_090, in that order), resets, waits for the others,
 then takes ``--steps`` steps with a small random action, rendering RGB-D for its cameras at every
-step. Throughput = all workers' steps / the slowest worker's time. Then, on one worker, the fast
-render mode (``LiberoEnv(antialias=False)``, no multisampling) against the default, the two
-taking turns camera count by camera count.
+step. Throughput = all workers' steps / the slowest worker's time.
 
-    python benchmarks/sim_throughput.py                 # 128 x 128, 40 steps per worker
-    python benchmarks/sim_throughput.py --size 224 --out benchmarks/results/sim_throughput.json
+1. Cameras x workers in the fast render mode (no multisampling, no reflections), with llvmpipe
+   on one rasteriser thread per worker (what the worker pool sets) and on its default.
+2. The render modes on one worker, taking turns round by round: ``libero`` (LIBERO's look),
+   ``no-msaa`` (the committed experiments' mode) and ``fast``.
+
+    python benchmarks/sim_throughput.py --out benchmarks/results/sim_throughput.json
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import multiprocessing as mp
+import os
+import statistics
 import time
-from pathlib import Path
 
+import harness
 import numpy as np
-
-from fourdvla.sim import LiberoEnv
-from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG
 
 CAMERAS = ("agentview", "robot0_eye_in_hand", "mv_090")
 
 
-def worker(cameras: int, size: int, steps: int, barrier, results, antialias=True) -> None:
+def worker(cameras, size, steps, mode, barrier, results) -> None:
+    from fourdvla.sim import LiberoEnv
+    from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG
+    from fourdvla.sim.env import RENDER_MODES
+
     names = CAMERAS[:cameras]
-    extra = LIBERO_TABLETOP_RIG.cameras([90]) if "mv_090" in names else []
+    antialias, reflections = RENDER_MODES[mode]
     env = LiberoEnv(
         "libero_spatial",
         0,
         cameras=names,
-        extra_cameras=extra,
+        extra_cameras=LIBERO_TABLETOP_RIG.cameras([90]) if "mv_090" in names else [],
         height=size,
         width=size,
         hard_reset=False,
         antialias=antialias,
+        reflections=reflections,
     )
     env.reset(0, render=bool(names))
     rng = np.random.default_rng(0)
@@ -52,72 +56,77 @@ def worker(cameras: int, size: int, steps: int, barrier, results, antialias=True
     env.close()
 
 
-def measure(cameras: int, workers: int, size: int, steps: int, antialias: bool = True) -> dict:
-    context = mp.get_context("spawn")  # each process makes its own EGL context
+def measure(cameras: int, workers: int, size: int, steps: int, mode: str, lp_threads) -> dict:
+    """Steps per second of ``workers`` processes (``lp_threads``: their LP_NUM_THREADS, None
+    for llvmpipe's default, one per core)."""
+    context = mp.get_context("spawn")  # each process makes its own GL context
     barrier, results = context.Barrier(workers), context.Queue()
-    procs = [
-        context.Process(target=worker, args=(cameras, size, steps, barrier, results, antialias))
-        for _ in range(workers)
-    ]
+    saved = os.environ.get("LP_NUM_THREADS")
+    if lp_threads is None:
+        os.environ.pop("LP_NUM_THREADS", None)
+    else:
+        os.environ["LP_NUM_THREADS"] = str(lp_threads)  # spawned children inherit it
+    args = (cameras, size, steps, mode, barrier, results)
+    procs = [context.Process(target=worker, args=args) for _ in range(workers)]
     for p in procs:
         p.start()
     times = [results.get() for _ in procs]
     for p in procs:
         p.join()
+    if saved is None:
+        os.environ.pop("LP_NUM_THREADS", None)
+    else:
+        os.environ["LP_NUM_THREADS"] = saved
     return {
         "cameras": cameras,
         "workers": workers,
-        "antialias": antialias,
+        "mode": mode,
+        "lp_threads": lp_threads,
         "steps_per_s": workers * steps / max(times),
         "ms_per_step_per_worker": 1e3 * sum(times) / (workers * steps),
     }
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--size", type=int, default=128, help="image height = width, pixels")
-    parser.add_argument("--steps", type=int, default=40, help="steps per worker")
-    parser.add_argument("--out", help="write the results as JSON here")
-    args = parser.parse_args()
+    p = harness.parser(__doc__)
+    p.add_argument("--size", type=int, default=128, help="image height = width, pixels")
+    p.add_argument("--steps", type=int, default=40, help="steps per worker")
+    p.add_argument("--rounds", type=int, default=3, help="turns of each render mode")
+    args = p.parse_args()
 
     rows = []
+    print(f"fast mode, {args.size} x {args.size} RGB-D, {args.steps} steps per worker")
+    print(f"{'cameras':>7} | {'workers':>7} | {'llvmpipe threads':>16} | {'steps/s':>8}")
     for workers in (1, 2):
         for cameras in (0, 1, 2, 3):
-            rows.append(measure(cameras, workers, args.size, args.steps))
-            r = rows[-1]
-            print(
-                f"  {cameras} cameras, {workers} workers: {r['steps_per_s']:.1f} steps/s",
-                flush=True,
-            )
+            for lp in (1, None) if cameras else (1,):
+                rows.append(measure(cameras, workers, args.size, args.steps, "fast", lp))
+                r = rows[-1]
+                threads = "default" if lp is None else lp
+                print(
+                    f"{cameras:>7} | {workers:>7} | {threads:>16} | {r['steps_per_s']:8.1f}",
+                    flush=True,
+                )
 
-    print(
-        f"\nLIBERO libero_spatial, {args.size} x {args.size} RGB-D, {args.steps} steps per worker"
-    )
-    print(f"{'cameras':>7} | {'1 worker':>16} | {'2 workers':>16} | {'2 / 1':>6}")
-    for cameras in (0, 1, 2, 3):
-        one = next(r for r in rows if r["cameras"] == cameras and r["workers"] == 1)
-        two = next(r for r in rows if r["cameras"] == cameras and r["workers"] == 2)
+    print("\nrender modes, 1 worker, 1 camera (agentview), one llvmpipe thread, taking turns")
+    modes = ("libero", "no-msaa", "fast")
+    turns = {m: [] for m in modes}
+    for _ in range(args.rounds):
+        for mode in modes:
+            r = measure(1, 1, args.size, args.steps, mode, 1)
+            turns[mode].append(r["steps_per_s"])
+            rows.append({**r, "pair": "render modes"})
+    medians = {m: statistics.median(v) for m, v in turns.items()}
+    for mode in modes:
         print(
-            f"{cameras:>7} | {one['steps_per_s']:>9.1f} steps/s | {two['steps_per_s']:>9.1f} "
-            f"steps/s | {two['steps_per_s'] / one['steps_per_s']:>5.2f}x"
+            f"{mode:>8}: {medians[mode]:5.1f} steps/s (rounds "
+            f"{', '.join(f'{v:.1f}' for v in turns[mode])});"
+            f" {medians[mode] / medians['no-msaa']:.2f}x no-msaa, "
+            f"{medians[mode] / medians['libero']:.2f}x libero"
         )
-
-    print("\nrender mode, 1 worker: default (4x multisampling) vs fast (antialias=False)")
-    print(f"{'cameras':>7} | {'default':>16} | {'fast':>16} | {'fast / default':>14}")
-    for cameras in (1, 2, 3):
-        default = measure(cameras, 1, args.size, args.steps)  # again, right before the fast one
-        fast = measure(cameras, 1, args.size, args.steps, antialias=False)
-        rows += [{**default, "pair": "render"}, {**fast, "pair": "render"}]
-        print(
-            f"{cameras:>7} | {default['steps_per_s']:>9.1f} steps/s | "
-            f"{fast['steps_per_s']:>9.1f} steps/s | "
-            f"{fast['steps_per_s'] / default['steps_per_s']:>13.2f}x",
-            flush=True,
-        )
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"args": vars(args), "results": rows}, indent=2))
-        print(f"wrote {args.out}")
+    physics = next(r for r in rows if r["cameras"] == 0 and r["workers"] == 1)["steps_per_s"]
+    print(f"physics alone, 1 worker: {physics:.1f} steps/s")
+    harness.write(args.out, args, rows, render_mode_medians=medians)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,8 @@ head, side by side.
   the current encode (``history_from_current``, no 224 x 224 vision pass), 16 or 4 tokens a
   history frame (``history_pool`` 2 or 4), and both together.
 
-All run on one random-init model (the InternVL2.5-1B architecture by default, bf16, CPU;
+All run on one random-init model (the InternVL2.5-1B architecture by default, bf16 where the
+hardware has it and float32 on a CPU without bf16 units, CPU;
 ``--device cuda`` for a GPU) and the same synthetic calibrated RGB-D episode. Latency: the
 policies take turns on each step in one process (rotating who goes first), so drift in the
 machine's speed hits them alike.
@@ -28,7 +29,7 @@ measures how many leading prompt positions two consecutive steps share (the keys
 prefix cache could reuse). Prints a table and the ratios to single frame; writes JSON with
 ``--out``.
 
-    python benchmarks/step_latency.py                      # InternVL2.5-1B, bf16
+    python benchmarks/step_latency.py                      # InternVL2.5-1B, --dtype auto
     python benchmarks/step_latency.py --preset tiny --steps 4
     python benchmarks/step_latency.py --device cuda --out benchmarks/results/step_latency_gpu.json
     python benchmarks/step_latency.py --configs "single frame;MBS, cached;derived history"
@@ -44,7 +45,8 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
+
+import harness
 
 # Name -> FourDVLAConfig changes over the built model (window 20, k = 6, MBS, MLP head), and
 # whether the policy caches history features.
@@ -290,7 +292,13 @@ def shared_prefix(args: argparse.Namespace, model) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="internvl2.5-1b")
-    parser.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
+    parser.add_argument(
+        "--dtype",
+        default="auto",
+        choices=["auto", "bfloat16", "float32"],
+        help="auto: bfloat16 on a GPU or a CPU with bf16 units, float32 on a CPU that would "
+        "emulate bf16 (up to ~90x slower there), so runs on both kinds of machine compare",
+    )
     parser.add_argument("--views", default="agentview", help="current views, comma-separated")
     parser.add_argument("--warmup", type=int, default=6, help="steps before timing (fills k)")
     parser.add_argument("--steps", type=int, default=20, help="timed steps")
@@ -305,6 +313,10 @@ def main() -> None:
     parser.add_argument("--out", help="write the results as JSON here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.dtype == "auto":  # resolved once, so every worker and the JSON name the same one
+        from fourdvla.hardware import resolve_dtype
+
+        args.dtype = str(resolve_dtype("auto", args.device)).removeprefix("torch.")
     args.configs = GROUPS.get(args.configs, args.configs.split(";"))
     unknown = [c for c in args.configs if c not in CONFIGS]
     if unknown or args.configs[0] != "single frame":
@@ -436,16 +448,7 @@ def main() -> None:
         f"attention: {parts['attn_implementation']}; consecutive MBS steps share the first "
         f"{parts['shared_prefix_tokens']} of {parts['shared_prefix_of']} language-model inputs"
     )
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        report = {
-            "args": vars(args),
-            "memory": memory_kind,
-            "results": results,
-            "components": parts,
-        }
-        Path(args.out).write_text(json.dumps(report, indent=2))
-        print(f"wrote {args.out}")
+    harness.write(args.out, args, results, memory=memory_kind, components=parts)
 
 
 if __name__ == "__main__":

@@ -140,7 +140,7 @@ def test_an_evaluation_whose_workers_fail_is_incomplete(checkpoint, tmp_path, ca
     out = tmp_path / "eval"
     argv = ["eval", "libero", str(broken), "--out", str(out), "--tasks", "0", "--seeds", "0"]
     argv += ["--init-states", "0-1", "--size", "32", "--max-steps", "2", "--soft-reset"]
-    assert main([*argv, "--no-antialias"]) == 1
+    assert main([*argv, "--render", "no-msaa"]) == 1
     assert json.loads((out / "settings.json").read_text())["antialias"] is False
     assert "incomplete: 2 episodes did not run" in capsys.readouterr().err
     overall = json.loads((out / "eval_info.json").read_text())["overall"]
@@ -190,3 +190,62 @@ def test_chunks_executed_open_loop(tmp_path):
     info = evaluate_libero(settings, progress=False, **common)
     assert info["per_episode"][0]["steps"] == 5 and "error" not in info["per_episode"][0]
     assert info["protocol"]["chunk_execution"].startswith("first 3 action(s)")
+
+
+class EveryFrame:
+    """A policy that asks for every frame (as before frames nobody reads were skipped)."""
+
+    def __init__(self, policy):
+        self.policy, self.actions = policy, []
+
+    def reset(self):
+        self.policy.reset()
+
+    def wants_observation(self):
+        return True
+
+    def act(self, observation):
+        self.actions.append(self.policy.act(observation))
+        return self.actions[-1]
+
+
+class Renders:
+    """A LIBERO environment that counts the steps it renders."""
+
+    def __init__(self, env):
+        self.env, self.rendered = env, 0
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def step(self, action, render=True):
+        self.rendered += render
+        return self.env.step(action, render=render)
+
+
+def test_a_single_frame_model_renders_only_the_frames_it_predicts_from():
+    from fourdvla.policy import FourDVLAPolicy
+    from fourdvla.sim.env import LiberoEnv
+
+    model = small_model(views=("agentview",), num_frames=1, chunk=3)
+    raw = LiberoEnv("libero_spatial", 0, ("agentview",), height=32, width=32, hard_reset=False)
+    job = EvalJob("libero_spatial", 0, 0, 0, (("agentview", "agentview"),))
+    try:
+        skipping, every = Renders(raw), Renders(raw)
+        logged = EveryFrame(FourDVLAPolicy(model, execute=3))
+        lean = FourDVLAPolicy(model, execute=3)
+        actions = []
+        original = lean.act
+        lean.act = lambda obs: actions.append(original(obs)) or actions[-1]
+        a = run_episode(skipping, lean, job, max_steps=7)
+        b = run_episode(every, logged, job, max_steps=7)
+        assert a["steps"] == b["steps"] == 7
+        np.testing.assert_array_equal(np.stack(actions), np.stack(logged.actions))
+        # Predictions at steps 1, 4 and 7 read the frames left by steps 3 and 6 only.
+        assert (skipping.rendered, every.rendered) == (2, 7)
+        # A history model reads every frame: nothing is skipped.
+        assert FourDVLAPolicy(
+            small_model(views=("agentview",), chunk=3), execute=3
+        ).needs_every_frame
+    finally:
+        raw.close()

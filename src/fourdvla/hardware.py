@@ -56,6 +56,18 @@ def cpu_dtype():
     return torch.bfloat16 if cpu_has_bf16() else torch.float32
 
 
+def runtime_dtype(stored, device=None):
+    """The dtype to run weights stored as ``stored`` on ``device`` (None: the CPU): the stored
+    one, except half precision on a CPU without bf16 units, which runs in float32 (emulated
+    bf16 there is up to ~90x slower; float16 on a CPU is slower still)."""
+    import torch  # kept out of import time, as above
+
+    on_cpu = device is None or torch.device(device).type == "cpu"
+    if on_cpu and stored in (torch.bfloat16, torch.float16) and not cpu_has_bf16():
+        return torch.float32
+    return stored
+
+
 def resolve_dtype(name: str, device: str = "cpu"):
     """A dtype by name (``float32``, ``bfloat16``, ``float16``), or ``auto``: bfloat16 on a GPU
     that has it, ``cpu_dtype()`` on a CPU."""

@@ -111,17 +111,33 @@ class FourDVLAPolicy:
         self._before_step = (self._frames.copy(), 0, [])
 
     @torch.no_grad()
-    def act(self, observation: dict) -> np.ndarray:
+    def act(self, observation: dict | None) -> np.ndarray:
         """One observation -> the (7,) action to execute now, as ACT's action queue and openpi's
         action-chunk broker do: a prediction every ``execute`` steps queues the first ``execute``
         actions of its chunk; in between, the observation only enters the window (``observe``),
-        so the history stays the one training saw."""
+        so the history stays the one training saw. ``observation`` may be None where
+        ``wants_observation()`` said it is not read."""
         if self._queue:
-            self.observe(observation)
+            if self.needs_every_frame:
+                self.observe(observation)
+            else:
+                self._timestep += 1  # nothing reads the frame; the step count still advances
         else:
             actions = self.step(observation)
             self._queue.extend(actions[: self.execute] if actions.ndim == 2 else [actions])
         return self._queue.popleft()
+
+    @property
+    def needs_every_frame(self) -> bool:
+        """Whether a frame taken between predictions is read later: by a history sampler
+        (k > 1), or by the absolute temporal code, which counts the steps through ``observe``."""
+        return self.needs.num_frames > 1 or self.config.temporal == "absolute"
+
+    def wants_observation(self) -> bool:
+        """Whether the next ``act`` reads its observation (it predicts, or the frame joins the
+        history); when not, ``act(None)`` pops the queued action and the caller need not render
+        one (a single-frame model executing a chunk)."""
+        return not self._queue or self.needs_every_frame
 
     def _new_frame(self, camera: dict, history: ViewInputs | None) -> _Frame:
         if history is None and self.needs.num_frames > 1:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from fourdvla.sim.cameras import TEST_AZIMUTHS, TRAIN_AZIMUTHS
+from fourdvla.sim.env import RENDER_MODES
 
 RIG_VIEWS = {
     "none": (),
@@ -12,6 +13,12 @@ RIG_VIEWS = {
     "test": tuple(TEST_AZIMUTHS),
     "all": (*TRAIN_AZIMUTHS, *TEST_AZIMUTHS),
 }
+
+
+def render_flags(mode: str) -> dict[str, bool]:
+    """``--render``'s mode as ``LiberoEnv``'s keywords (antialias, reflections)."""
+    antialias, reflections = RENDER_MODES[mode]
+    return {"antialias": antialias, "reflections": reflections}
 
 
 def parse_indices(text: str) -> list[int]:

@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections import Counter
 
-from fourdvla.cli.args import parse_indices, rig_azimuths
+from fourdvla.cli.args import parse_indices, render_flags, rig_azimuths
 from fourdvla.eval import EvalSettings, evaluate_libero, evaluate_mvbench
 from fourdvla.eval.report import azimuth_table, overall_summary, task_table
 from fourdvla.model.hub import resolve_checkpoint
@@ -54,7 +54,7 @@ def _evaluate(args: argparse.Namespace) -> dict:
         hard_reset=not args.soft_reset,
         max_steps=args.max_steps,
         execute=args.execute,
-        antialias=not args.no_antialias,
+        **render_flags(args.render),
         server=args.server or "",
     )
     common = {

@@ -77,8 +77,23 @@ def add_sim(commands) -> None:
         "--keep-failed", action="store_true", help="also store expert rollouts that fail the task"
     )
     rec.add_argument("--out", default="outputs/episodes", help="episode store to write into")
-    rec.add_argument(
-        "--no-antialias", action="store_true", help="render without multisampling (faster)"
+    _render_option(rec)
+
+
+# fourdvla.sim.env.RENDER_MODES' names, spelled out: importing the simulator package here would
+# load torch for `fourdvla --help` (a test checks the two agree).
+RENDER_CHOICES = ("libero", "no-msaa", "fast")
+
+
+def _render_option(command, advice: str = "") -> None:
+    command.add_argument(
+        "--render",
+        choices=RENDER_CHOICES,
+        default="libero",
+        help="render mode: libero (LIBERO's look: 4x multisampling, reflections), no-msaa "
+        "(without multisampling), fast (without multisampling or reflections: about 2.5x "
+        f"faster on software GL, the same depth, K and poses){'; ' + advice if advice else ''} "
+        "(default: %(default)s)",
     )
 
 
@@ -225,11 +240,7 @@ def add_eval(commands) -> None:
         action="store_true",
         help="reset in place (fast) instead of the protocol's hard reset",
     )
-    ev.add_argument(
-        "--no-antialias",
-        action="store_true",
-        help="render without multisampling (the fast mode: evaluate as the data was rendered)",
-    )
+    _render_option(ev, "evaluate as the training data was rendered")
     ev.add_argument(
         "--allow-crashes",
         action="store_true",

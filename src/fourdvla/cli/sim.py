@@ -7,7 +7,7 @@ import json
 from collections import Counter
 from pathlib import Path
 
-from fourdvla.cli.args import parse_indices, recording
+from fourdvla.cli.args import parse_indices, recording, render_flags
 from fourdvla.data.libero import RecordJob, record_all
 from fourdvla.data.store import EpisodeStore
 from fourdvla.sim.rig import rig_report
@@ -50,7 +50,7 @@ def record_jobs(args: argparse.Namespace) -> list[RecordJob]:
                 init_state,
                 out=args.out,
                 seed=args.seed,
-                antialias=not args.no_antialias,
+                **render_flags(args.render),
                 **options,
             )
             if replay is not None:

@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from fourdvla.data.episode import Episode
+from fourdvla.data.episode import Episode, EpisodeReader
 from fourdvla.data.store import EpisodeStore
 from fourdvla.jobs import Resources, row, run
 from fourdvla.sim.cameras import DEFAULT_CAMERAS
-from fourdvla.sim.env import CONTROL_HZ, find_task, rig_env
+from fourdvla.sim.env import CONTROL_HZ, find_task, render_mode, rig_env
 from fourdvla.sim.rollout import render_states, rollout
 
 NOOP_THRESHOLD = 1e-4
@@ -62,17 +62,22 @@ def libero_episode(env, states, actions, steps, success: bool, **metadata) -> Ep
             "action_units": "LIBERO OSC_POSE controller units",
             "action_rotation": "rotvec",  # OSC_POSE's rotation delta is an axis-angle vector
             "image_orientation": "vertical flip of MuJoCo's render (geometrically correct)",
-            "antialias": env.antialias,  # rendered with multisampling (LiberoEnv.antialias)
+            # how it was rendered (LiberoEnv): train and test must render alike
+            "antialias": env.antialias,
+            "reflections": env.reflections,
+            "render_mode": render_mode(env.antialias, env.reflections),
             **metadata,
         },
         extras={"states": np.asarray(states), "model_xml": np.bytes_(env.model_xml())},
     )
 
 
-def _simulator(resources: Resources, suite, task, cameras, rig, height, width, antialias=True):
-    """The worker's simulator for these cameras, kept while they stay the same. It resets in
-    place (``hard_reset=False``): recording and re-rendering set every state themselves."""
-    key = (suite, task, tuple(cameras), tuple(rig), height, width, antialias)
+def _simulator(resources: Resources, suite, task, cameras, rig, height, width, render=(True, True)):
+    """The worker's simulator for these cameras, kept while they stay the same; ``render`` is
+    the render mode's (antialias, reflections). It resets in place (``hard_reset=False``):
+    recording and re-rendering set every state themselves."""
+    antialias, reflections = render
+    key = (suite, task, tuple(cameras), tuple(rig), height, width, render)
     return resources.get(
         "env",
         key,
@@ -85,6 +90,7 @@ def _simulator(resources: Resources, suite, task, cameras, rig, height, width, a
             width=width,
             hard_reset=False,
             antialias=antialias,
+            reflections=reflections,
         ),
     )
 
@@ -101,7 +107,7 @@ class RecordJob:
         out: the episode store's folder (created if needed).
         cameras: camera names to render; rig: MV-Bench azimuths to add as cameras ``mv_<az>``.
         height / width: image size in pixels.
-        antialias: render with multisampling (False: the fast render mode, ``LiberoEnv``).
+        antialias / reflections: the render mode (``LiberoEnv``; both False: the fast mode).
         actions: (T, 7) project actions to replay instead of running the expert.
         keep_failed: also store expert rollouts that fail the task (dropped by default).
     """
@@ -115,6 +121,7 @@ class RecordJob:
     height: int = 128
     width: int = 128
     antialias: bool = True
+    reflections: bool = True
     seed: int = 0
     actions: np.ndarray | None = field(default=None, compare=False)
     keep_failed: bool = False
@@ -134,9 +141,14 @@ def record(job: RecordJob, resources: Resources | None = None) -> dict:
             return record(job, resources)
     store = resources.get("store", job.out, lambda: EpisodeStore(job.out, create=True))
     if job.name in store:
+        differ = recorded_otherwise(store, job)
+        if differ:
+            reason = f"the store holds {job.name} recorded otherwise ({differ}); use another store"
+            return row("failed", reason, name=job.name)
         return row("present", name=job.name)
+    render = (job.antialias, job.reflections)
     env = _simulator(
-        resources, job.suite, job.task, job.cameras, job.rig, job.height, job.width, job.antialias
+        resources, job.suite, job.task, job.cameras, job.rig, job.height, job.width, render
     )
     episode = rollout(env, job.init_state, job.seed, job.actions)
     steps = len(episode.actions)
@@ -157,6 +169,21 @@ def record(job: RecordJob, resources: Resources | None = None) -> dict:
         ),
     )
     return row("written", name=job.name, success=bool(episode.success), steps=steps)
+
+
+def recorded_otherwise(store: EpisodeStore, job: RecordJob) -> str:
+    """How an episode already in the store differs from ``job`` in what its frames look like
+    (render mode, image size): episodes of one store must render alike ("" if they do)."""
+    with EpisodeReader(store.path(job.name)) as reader:
+        metadata = reader.metadata
+    want = render_mode(job.antialias, job.reflections)
+    # An episode recorded before reflections were a choice rendered them.
+    have = metadata.get("render_mode") or render_mode(metadata.get("antialias", True))
+    differ = [f"render mode {have} (now {want})"] if have != want else []
+    sizes = {tuple(size) for size in store.index[job.name]["cameras"].values()}
+    if sizes != {(job.height, job.width)}:
+        differ.append(f"size {sorted(sizes)} (now {(job.height, job.width)})")
+    return ", ".join(differ)
 
 
 def record_all(jobs: Sequence[RecordJob], workers: int = 1, progress: bool = True) -> list[dict]:

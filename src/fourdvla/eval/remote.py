@@ -30,6 +30,7 @@ class ServedModel:
     chunk: int
     checkpoint: str
     checkpoint_sha256: str
+    needs_every_frame: bool = True
 
 
 @functools.cache  # one look per process: the report and the settings both ask
@@ -51,6 +52,7 @@ def served_model(uri: str) -> ServedModel:
         shape[0] if len(shape) == 2 else 1,
         meta["checkpoint"],
         meta["checkpoint_sha256"],
+        meta.get("needs_every_frame", True),  # a server that does not say: send every frame
     )
 
 
@@ -59,18 +61,26 @@ class RemotePolicy:
 
     def __init__(self, uri: str, execute: int = 1, timeout: float | None = 120.0):
         self.client = PolicyClient(uri, port=None, timeout=timeout)
-        self.execute = check_execute(execute, served_model(uri).chunk)
+        served = served_model(uri)
+        self.execute = check_execute(execute, served.chunk)
+        self.needs_every_frame = served.needs_every_frame
         self._queue: deque[np.ndarray] = deque()
 
     def reset(self) -> None:
         self.client.reset()
         self._queue.clear()
 
-    def act(self, observation: dict) -> np.ndarray:
+    def wants_observation(self) -> bool:
+        """As ``FourDVLAPolicy.wants_observation``, by the server's word."""
+        return not self._queue or self.needs_every_frame
+
+    def act(self, observation: dict | None) -> np.ndarray:
         """One observation -> the (7,) action to execute now (chunks as ``FourDVLAPolicy.act``
-        executes them: the frames in between only join the history)."""
+        executes them: the frames in between only join the history, and are not sent where
+        the server reads none)."""
         if self._queue:
-            self.client.observe(observation)
+            if self.needs_every_frame:
+                self.client.observe(observation)
         else:
             actions = np.asarray(self.client.infer(observation)["actions"])
             self._queue.extend(actions[: self.execute] if actions.ndim == 2 else [actions])

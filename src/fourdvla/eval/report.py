@@ -17,11 +17,13 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from fourdvla.eval.rollout import EvalJob
 from fourdvla.eval.runner import EvalSettings, model_identity
+from fourdvla.hardware import runtime_dtype
 from fourdvla.sim.cameras import TEST_AZIMUTHS, TRAIN_AZIMUTHS, view_name
-from fourdvla.sim.env import MAX_STEPS, WAIT_STEPS, renderer
+from fourdvla.sim.env import MAX_STEPS, WAIT_STEPS, render_mode, renderer
 
 PACKAGES = (
     "fourdvla",
@@ -152,12 +154,27 @@ def protocol(settings: EvalSettings, jobs: Sequence[EvalJob]) -> dict:
         "renderer": renderer(),  # the workers choose the same (or inherit this process's)
         "resolution": [settings.height, settings.width],
         "antialias": settings.antialias,
+        "reflections": settings.reflections,
+        "render_mode": render_mode(settings.antialias, settings.reflections),
         "chunk_execution": f"first {settings.execute} action(s) of each prediction, then re-plan",
         **model_identity(settings),
+        **({} if settings.server else {"model_dtype": model_dtype(settings)}),
         **({"server": settings.server} if settings.server else {}),
         "packages": package_versions(),
         **settings.extra,
     }
+
+
+def model_dtype(settings: EvalSettings) -> str:
+    """The dtype the workers run the checkpoint in (its stored one, or float32 for half
+    precision on a CPU without bf16 units: ``hardware.runtime_dtype``)."""
+    from safetensors import safe_open
+
+    with safe_open(str(Path(settings.checkpoint) / "model.safetensors"), "pt") as f:
+        stored = f.get_slice("action_query").get_dtype()
+    names = {"F32": torch.float32, "BF16": torch.bfloat16, "F16": torch.float16}
+    dtype = runtime_dtype(names.get(stored, torch.float32), settings.device)
+    return str(dtype).removeprefix("torch.")
 
 
 def task_table(info: dict) -> str:

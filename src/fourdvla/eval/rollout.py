@@ -50,8 +50,9 @@ class EvalJob:
 
 def run_episode(env, policy, job: EvalJob, max_steps: int = 0, video_path: Path | None = None):
     """One closed-loop episode (``max_steps``: 0 = the suite's limit); the policy executes its
-    chunks as it was set to (``FourDVLAPolicy.act``). Returns the record; with ``video_path``,
-    writes the primary view's frames there."""
+    chunks as it was set to (``FourDVLAPolicy.act``), and a step whose frame the policy will not
+    read (``wants_observation``) is not rendered. Returns the record; with ``video_path``,
+    writes the primary view's frames there (every step rendered)."""
     camera_map = dict(job.camera_map)
     obs = env.reset(job.init_state, seed=job.seed)
     policy.reset()
@@ -60,12 +61,17 @@ def run_episode(env, policy, job: EvalJob, max_steps: int = 0, video_path: Path 
     tick = time.perf_counter()
     while steps < limit:
         steps += 1
-        seen = {
-            "instruction": obs["instruction"],
-            "cameras": {view: obs["cameras"][cam] for view, cam in camera_map.items()},
-            "state": obs["state"],  # proprioception: read by a model with the proprio token
-        }
-        obs, success, done = env.step(policy.act(seen))
+        seen = None
+        if obs is not None:
+            seen = {
+                "instruction": obs["instruction"],
+                "cameras": {view: obs["cameras"][cam] for view, cam in camera_map.items()},
+                "state": obs["state"],  # proprioception: read by a model with the proprio token
+            }
+        action = policy.act(seen)
+        # Render only a frame someone reads: the policy's next step, or the video.
+        render = video_path is not None or policy.wants_observation()
+        obs, success, done = env.step(action, render=render)
         if video_path is not None:
             frames.append(obs["cameras"][next(iter(camera_map.values()))]["rgb"])
         if success or done:

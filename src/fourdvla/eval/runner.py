@@ -47,7 +47,8 @@ class EvalSettings:
         execute: actions of each predicted chunk executed before the next prediction (ACT-style
             open loop; the frames in between still enter the policy's window); 1 re-plans at
             every step.
-        antialias: the render mode (``LiberoEnv``); evaluate as the training data was rendered.
+        antialias / reflections: the render mode (``LiberoEnv``); evaluate as the training
+            data was rendered.
         videos_per_task: rollout videos kept per task; device: where the model runs.
         extra: facts added to the report's protocol.
         server: a policy server's ws:// URI that runs the model instead of ``checkpoint``
@@ -62,6 +63,7 @@ class EvalSettings:
     max_steps: int = 0
     execute: int = 1
     antialias: bool = True
+    reflections: bool = True
     videos_per_task: int = 1
     device: str = "cpu"
     extra: dict = field(default_factory=dict)
@@ -109,7 +111,12 @@ def settings_fingerprint(settings: EvalSettings) -> dict:
         "execute": settings.execute,
         "hard_reset": settings.hard_reset,
         "antialias": settings.antialias,
+        "reflections": settings.reflections,
     }
+
+
+# Settings added after evaluations were stored: a stored fingerprint without one ran with this.
+ADDED_SETTINGS = {"reflections": True}
 
 
 def _check_settings(out: Path, fingerprint: dict, has_episodes: bool) -> None:
@@ -129,7 +136,7 @@ def _check_settings(out: Path, fingerprint: dict, has_episodes: bool) -> None:
         differ = [
             f"{k} {show(stored.get(k))!r} (now {show(v)!r})"
             for k, v in fingerprint.items()
-            if stored.get(k) != v
+            if stored.get(k, ADDED_SETTINGS.get(k)) != v
         ]
         if differ:
             raise ValueError(
@@ -168,6 +175,7 @@ def _evaluate(item: tuple[EvalJob, str | None], resources: Resources, settings: 
                 width=settings.width,
                 hard_reset=settings.hard_reset,
                 antialias=settings.antialias,
+                reflections=settings.reflections,
             ),
         )
         record = run_episode(env, policy, job, settings.max_steps, video and Path(video))

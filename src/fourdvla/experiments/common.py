@@ -19,15 +19,15 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from fourdvla.data.libero import RecordJob, record_all
+from fourdvla.data.libero import RecordJob, record_all, recorded_otherwise
 from fourdvla.data.store import EpisodeStore
 from fourdvla.eval import EvalSettings, evaluate_libero, evaluate_mvbench
 from fourdvla.eval.runner import checkpoint_hash
-from fourdvla.experiments.results import ResultsFolder
+from fourdvla.experiments.results import ADDED, ResultsFolder
 from fourdvla.model import FourDVLA
 from fourdvla.sim.cameras import TRAIN_AZIMUTHS, view_name
 from fourdvla.train import Recipe, get_recipe, train
-from fourdvla.train.trainer import check_recipe, latest_checkpoint
+from fourdvla.train.trainer import MACHINE_FILE, check_recipe, latest_checkpoint
 
 SUITE = "libero_spatial"
 ARMS = {"rgb": False, "3d": True}  # arm -> spatial embedding (both read the same RGB-D data)
@@ -39,8 +39,9 @@ class Recording:
     """The training trajectories: expert rollouts of ``task`` from ``init_states``, each
     rendered at ``size`` x ``size`` from ``views_per_trajectory`` of the ``pool`` azimuths
     (trajectory i from every ``len(pool) // views_per_trajectory``-th view starting at i, so each
-    view sees the same number of trajectories). ``antialias`` False is the fast render mode
-    (``LiberoEnv``), used for the evaluations too."""
+    view sees the same number of trajectories). ``antialias`` and ``reflections`` are the render
+    mode (``LiberoEnv``; the committed experiments ran without multisampling, with
+    reflections), used for the evaluations too."""
 
     task: int = 0
     init_states: tuple[int, ...] = tuple(range(40))
@@ -48,6 +49,7 @@ class Recording:
     views_per_trajectory: int = 3
     size: int = 128
     antialias: bool = False
+    reflections: bool = field(default=True, metadata=ADDED)
 
     def __post_init__(self):
         if not 1 <= self.views_per_trajectory <= len(self.pool):
@@ -75,6 +77,7 @@ class Recording:
                 height=self.size,
                 width=self.size,
                 antialias=self.antialias,
+                reflections=self.reflections,
             )
             for i, state in enumerate(self.init_states)
         ]
@@ -263,9 +266,11 @@ def run_all(
 def training_facts(run_dir: Path) -> dict:
     """What a results file keeps of a training run: its weights' sha256 (same bytes, same
     model) and its loss curve (every logged term, every ``LOSS_EVERY``-th step and the last)."""
+    machine = run_dir / MACHINE_FILE  # the machine of the run's last (re)start
     return {
         "weights_sha256": checkpoint_hash(run_dir / "model"),
         "losses": loss_curve(run_dir / "metrics.jsonl"),
+        **({"training_machine": json.loads(machine.read_text())} if machine.exists() else {}),
     }
 
 
@@ -291,6 +296,10 @@ def record(recording: Recording, store: Path, workers: int, progress: bool) -> N
     """Record the trajectories the store lacks; with none lacking, no simulator worker starts
     (every resumed experiment, and the demo, which times this stage, call it again)."""
     recorded = EpisodeStore(store) if (store / "store.json").exists() else ()
+    for job in (job for job in recording.jobs(store) if job.name in recorded):
+        differ = recorded_otherwise(recorded, job)
+        if differ:  # one experiment never mixes render modes or sizes
+            raise ValueError(f"out: {store} holds {job.name} recorded otherwise ({differ})")
     jobs = [job for job in recording.jobs(store) if job.name not in recorded]
     if not jobs:
         return
@@ -334,6 +343,7 @@ def evaluate_run(
         max_steps=evaluation.max_steps,
         execute=evaluation.execute,
         antialias=recording.antialias,
+        reflections=recording.reflections,
     )
     where = {"init_states": evaluation.init_states, "seeds": (0,), "workers": workers}
     if azimuths is None:

@@ -36,6 +36,7 @@ from fourdvla.experiments.common import (
     seeds_to_run,
 )
 from fourdvla.experiments.results import (
+    ADDED,
     ResultsFolder,
     crashes,
     pooled,
@@ -105,14 +106,15 @@ BASE_ROWS = {
 @dataclass(frozen=True)
 class LiberoRecording:
     """The training trajectories: expert rollouts of ``tasks`` from ``init_states``, rendered at
-    ``size`` x ``size`` from LIBERO's ``cameras``; ``antialias`` False is the fast render mode,
-    used for the evaluations too."""
+    ``size`` x ``size`` from LIBERO's ``cameras``; ``antialias`` and ``reflections`` are the
+    render mode (``LiberoEnv``), used for the evaluations too."""
 
     tasks: tuple[int, ...] = (0, 1, 2, 3)
     init_states: tuple[int, ...] = tuple(range(20))
     cameras: tuple[str, ...] = ("agentview",)
     size: int = 128
     antialias: bool = False
+    reflections: bool = field(default=True, metadata=ADDED)
 
     def jobs(self, store: Path) -> list[RecordJob]:
         return [
@@ -125,6 +127,7 @@ class LiberoRecording:
                 height=self.size,
                 width=self.size,
                 antialias=self.antialias,
+                reflections=self.reflections,
             )
             for task in self.tasks
             for state in self.init_states

@@ -230,7 +230,7 @@ class FourDVLA(nn.Module):
     def from_internvl(
         cls,
         path: str | Path,
-        dtype: torch.dtype = torch.bfloat16,
+        dtype: torch.dtype | None = None,
         normalizer: ActionNormalizer | None = None,
         *,
         revision: str | None = None,
@@ -242,7 +242,9 @@ class FourDVLA(nn.Module):
         tokenizer: a local folder or a Hub repository id such as
         ``"OpenGVLab/InternVL2_5-1B-MPO-hf"``, resolved through huggingface_hub's cache
         (``revision``, ``cache_dir``, ``token``, ``HF_HUB_OFFLINE``; ``hub.resolve_checkpoint``).
-        The new 4D parts are freshly initialised; ``overrides`` are FourDVLAConfig fields."""
+        The new 4D parts are freshly initialised; ``overrides`` are FourDVLAConfig fields.
+        ``dtype`` None keeps the checkpoint's bfloat16, except on a machine whose CPU would
+        emulate it (no GPU, no bf16 units: float32 there, ``hardware.runtime_dtype``)."""
         hub = {"revision": revision, "cache_dir": cache_dir, "token": token}
         return pretrained.from_internvl(cls, path, dtype, normalizer, **hub, **overrides)
 

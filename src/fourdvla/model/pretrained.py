@@ -18,6 +18,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from transformers import AutoModel, InternVLConfig
 
+from fourdvla.hardware import runtime_dtype
 from fourdvla.model.card import CARD_FILE, model_card
 from fourdvla.model.configuration import FourDVLAConfig
 from fourdvla.model.hub import resolve_checkpoint, upload_checkpoint
@@ -33,7 +34,7 @@ log = logging.getLogger(__name__)
 def from_internvl(
     cls,
     path: str | Path,
-    dtype: torch.dtype,
+    dtype: torch.dtype | None,
     normalizer: ActionNormalizer | None,
     *,
     revision: str | None = None,
@@ -48,6 +49,8 @@ def from_internvl(
     folder = resolve_checkpoint(path, revision=revision, cache_dir=cache_dir, token=token)
     if not (folder / CONFIG_FILE).exists():
         raise ValueError(f"path: {path} has no {CONFIG_FILE}; expected an InternVL checkpoint")
+    if dtype is None:  # InternVL's weights are bf16: kept, except on a CPU without bf16 units
+        dtype = runtime_dtype(torch.bfloat16, "cuda" if torch.cuda.is_available() else "cpu")
     full = InternVLForConditionalGeneration.from_pretrained(folder, dtype=dtype)
     vlm = full.model
     del full
@@ -143,7 +146,8 @@ def from_pretrained(
         raise ValueError("overrides: the backbone (internvl) comes from the checkpoint")
     config = FourDVLAConfig.load(directory / CONFIG_FILE).replace(**overrides)
     state = load_file(directory / WEIGHTS_FILE)
-    dtype = dtype or state["action_query"].dtype
+    # Unasked, the weights run as stored, but not in half precision on a CPU without bf16 units.
+    dtype = dtype or runtime_dtype(state["action_query"].dtype, device)
     processor = FourDVLAProcessor.from_pretrained(directory, config)
     with no_init_weights():  # every backbone weight is overwritten below
         vlm = AutoModel.from_config(InternVLConfig(**config.internvl), dtype=dtype)

@@ -90,6 +90,9 @@ def metadata(model) -> dict:
         "history_size": list(cfg.history_size),
         "window": cfg.window,
         "num_frames": cfg.num_frames,
+        # whether the frames between predictions are read (history, the absolute step code);
+        # when not, a client executing a chunk need not send them
+        "needs_every_frame": cfg.data_needs().num_frames > 1 or cfg.temporal == "absolute",
         "normalization": None
         if model.processor.normalizer is None
         else model.processor.normalizer.mode,

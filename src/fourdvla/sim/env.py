@@ -41,6 +41,18 @@ MAX_STEPS = {
     "libero_90": 400,
 }
 WAIT_STEPS = 10
+# The render modes as (antialias, reflections): LIBERO's look, without multisampling (what the
+# committed spatial and history experiments used), and the fast mode, without either.
+RENDER_MODES = {"libero": (True, True), "no-msaa": (False, True), "fast": (False, False)}
+FAST = RENDER_MODES["fast"]
+
+
+def render_mode(antialias: bool, reflections: bool = True) -> str:
+    """The name of a render mode (``RENDER_MODES``), for reports and episode metadata."""
+    names = {flags: name for name, flags in RENDER_MODES.items()}
+    return names.get((antialias, reflections), "msaa-no-reflections")
+
+
 CONTROL_HZ = 20  # LIBERO's control rate: actions per second
 NOOP = np.array([0, 0, 0, 0, 0, 0, 0], dtype=np.float64)  # project convention: gripper 0 = open
 BASE_BODY = "robot0_base"
@@ -175,8 +187,12 @@ class LiberoEnv:
             instead of resetting in place (0.02 s; ``set_init_state`` overwrites the full state,
             so trajectories are identical).
         antialias: render with MuJoCo's default 4x multisampling (LIBERO's look); False renders
-            without it, faster on software GL (the fast mode the spatial experiments
-            record and evaluate with: train and test must render alike).
+            without it, faster on software GL (the spatial experiments record and evaluate
+            so: train and test must render alike).
+        reflections: render the reflective surfaces' mirror images (LIBERO's look: the table
+            top mirrors the scene, which renders it twice); False leaves them out, half a
+            render's cost on software GL. Depth, K and the poses are the same either way.
+            ``render_mode`` names the pair; ``FAST`` (neither) is the fast render mode.
     """
 
     def __init__(
@@ -189,6 +205,7 @@ class LiberoEnv:
         width: int = 128,
         hard_reset: bool = True,
         antialias: bool = True,
+        reflections: bool = True,
     ):
         robosuite, benchmark, get_libero_path, task_mapping, bddl_utils = _libero()
         if suite not in MAX_STEPS:
@@ -212,7 +229,7 @@ class LiberoEnv:
         self.cameras = tuple(cameras)
         self.extra_cameras = tuple(extra_cameras)
         self.height, self.width = height, width
-        self.antialias = antialias
+        self.antialias, self.reflections = antialias, reflections
 
         problem = bddl_utils.get_problem_info(self.bddl_file)["problem_name"]
         env_class = task_mapping[problem]
@@ -270,8 +287,12 @@ class LiberoEnv:
 
         if name not in self.cameras:
             raise ValueError(f"camera: {name!r} was not requested (have {list(self.cameras)})")
+        # Several environments in one process each have a GL context; draw in this one's.
+        self.sim._render_context_offscreen.gl_ctx.make_current()
         if not self.antialias:
             self._without_multisampling()
+        if not self.reflections:
+            self._without_reflections()
         rgb, buffer = self.sim.render(
             camera_name=name, width=self.width, height=self.height, depth=True
         )
@@ -299,6 +320,17 @@ class LiberoEnv:
             context = self.sim._render_context_offscreen
             context.con.free()
             context._set_mujoco_context_and_buffers()  # robosuite's: buffers from the model
+
+    def _without_reflections(self) -> None:
+        """Render reflective surfaces without their mirror image: MuJoCo draws the whole scene a
+        second time, mirrored, for them (the table top), which on software GL is about half of a
+        render (``benchmarks/render_profile.py``). Only the colour inside those surfaces
+        changes; the depth buffer holds the real surfaces either way. The flag lives in the
+        render context, which a hard reset rebuilds, so it is set at every render."""
+        import mujoco  # the sim extra, imported by now
+
+        context = self.sim._render_context_offscreen
+        context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
 
     def eef_position(self) -> np.ndarray:
         """The end effector's grip site in the robot base frame (metres)."""

@@ -7,14 +7,18 @@ process holds the whole model)."""
 from __future__ import annotations
 
 import importlib.util
+import logging
 import os
 from collections import Counter
 from pathlib import Path
 
 import torch
 
+from fourdvla.hardware import cpu_has_bf16, cpu_model
 from fourdvla.model import FourDVLA
 from fourdvla.train.recipes import Recipe
+
+log = logging.getLogger(__name__)
 
 
 def enable_gradient_checkpointing(model: FourDVLA) -> None:
@@ -119,7 +123,7 @@ def make_accelerator(recipe: Recipe, out: Path, wandb: bool):
         # Without a GPU, several processes (torchrun / accelerate launch) train with gloo.
         cpu=not torch.cuda.is_available(),
         fsdp_plugin=fsdp,
-        mixed_precision=recipe.precision,
+        mixed_precision=effective_precision(recipe),
         gradient_accumulation_steps=recipe.grad_accumulation,
         log_with=["tensorboard"] + (["wandb"] if wandb else []),
         # TensorBoard writes to tensorboard/<project>: the project is also wandb's.
@@ -149,6 +153,19 @@ def make_accelerator(recipe: Recipe, out: Path, wandb: bool):
             f"does not split over {accelerator.num_processes} processes"
         )
     return accelerator
+
+
+def effective_precision(recipe: Recipe) -> str:
+    """The recipe's precision as this machine runs it: bf16 autocast where the hardware has
+    bf16 (a GPU, a CPU with bf16 units), float32 ("no") on a CPU that would emulate it, where
+    bf16 matmuls run up to ~90x slower (logged; the run folder's ``machine.json`` says so)."""
+    if recipe.precision == "bf16" and not torch.cuda.is_available() and not cpu_has_bf16():
+        log.warning(
+            "precision: bf16 on a CPU without bf16 units (%s) is emulated; training in float32",
+            cpu_model(),
+        )
+        return "no"
+    return recipe.precision
 
 
 def set_cpu_threads(recipe: Recipe, accelerator) -> None:

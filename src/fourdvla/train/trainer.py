@@ -6,6 +6,7 @@ Output folder::
 
     out/
       recipe.json            the recipe as run (after overrides)
+      machine.json           the machine (CPU, threads, commit) and the precision it ran in
       metrics.jsonl          one line per optimizer step: loss terms, learning rate, samples/s
       checkpoints/step_<n>/  model/ (a from_pretrained folder with the action statistics),
                              accelerate's state (model, optimizer, scheduler, RNG; sharded
@@ -43,6 +44,7 @@ from fourdvla.data.dataset import EpisodeDataset
 from fourdvla.data.shards import ShardStream, is_sharded
 from fourdvla.data.store import EpisodeStore
 from fourdvla.durable import fsync_dir, replace_dir, write_atomic
+from fourdvla.hardware import machine_facts
 from fourdvla.model import FourDVLA
 from fourdvla.model.hub import resolve_checkpoint
 from fourdvla.train.engine import (
@@ -58,6 +60,7 @@ from fourdvla.train.recipes import Recipe, recipe_changes
 CHECKPOINTS = "checkpoints"
 LATEST = "latest"
 STATE_FILE = "trainer_state.json"
+MACHINE_FILE = "machine.json"  # the machine and precision of the run's last (re)start
 
 log = logging.getLogger(__name__)
 
@@ -455,6 +458,9 @@ def train(
     if accelerator.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2))
+        # What ran it: numerics differ across CPUs, and the precision may not be the recipe's.
+        facts = {**machine_facts(), "precision": accelerator.mixed_precision}
+        write_atomic(out / MACHINE_FILE, json.dumps(facts, indent=2) + "\n")
     accelerator.init_trackers(
         wandb_project,
         config={
