@@ -118,4 +118,4 @@ def test_experiment_runs_the_named_protocol_into_its_folders(tmp_path, monkeypat
     assert main(["experiment", "chaos-long"]) == 0
     protocol, out = calls[-1][:2]
     assert (protocol, out) == (experiments.ChaosProtocol.long(), "outputs/experiments/spatial")
-    assert (tmp_path / "benchmarks" / "results" / "chaos-long" / "table.md").exists()
+    assert (tmp_path / "results" / "chaos-long" / "table.md").exists()

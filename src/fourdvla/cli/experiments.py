@@ -10,14 +10,18 @@ from fourdvla.experiments import (
     ChaosProtocol,
     HistoryProtocol,
     MVBenchProtocol,
+    PretrainProtocol,
     chaos,
     history,
     mvbench,
+    pretrain_report,
     run_chaos,
     run_history,
     run_mvbench,
+    run_pretrain,
 )
 from fourdvla.experiments.common import LABELS
+from fourdvla.experiments.pretrain import run_pilot
 
 
 def demo_command(args: argparse.Namespace) -> int:
@@ -54,7 +58,10 @@ def experiment_command(args: argparse.Namespace) -> int:
         "mvbench": (MVBenchProtocol, run_mvbench, mvbench.report),
         "history": (HistoryProtocol, run_history, history.report),
         "history-budget": (HistoryProtocol, run_history, history.report),
-    }[args.name]
+        "pretrain": (PretrainProtocol, run_pretrain, pretrain_report.report),
+    }.get(args.name, (PretrainProtocol, None, None))
+    if args.name == "pretrain-pilot":
+        return pilot_command(args)
     if args.quick:
         protocol = protocol_type.quick()
     elif args.name == "history-budget":
@@ -66,7 +73,7 @@ def experiment_command(args: argparse.Namespace) -> int:
     quick = "-quick" if args.quick else ""
     results = args.results or f"results/{args.name}{quick}"
     # chaos and mvbench share their data, as the two history experiments do theirs
-    store = "history" if args.name.startswith("history") else "spatial"
+    store = {"history": "history", "pretrain": "pretrain"}.get(args.name.split("-")[0], "spatial")
     out = args.out or f"outputs/experiments/{store}{quick}"
     if args.report:
         summary = report(protocol, results)
@@ -75,4 +82,18 @@ def experiment_command(args: argparse.Namespace) -> int:
         summary = run(protocol, out, results, workers=args.workers, ablate=args.ablate, seeds=seeds)
     print((Path(results) / "table.md").read_text(), end="")
     print(f"results: {results} ({'complete' if summary['complete'] else 'incomplete'})")
+    return 0
+
+
+def pilot_command(args: argparse.Namespace) -> int:
+    """The pretraining pilot: loss curves that set the protocol's length and model size."""
+    protocol = PretrainProtocol.quick() if args.quick else PretrainProtocol()
+    quick = "-quick" if args.quick else ""
+    results = args.results or f"results/pretrain-pilot{quick}"
+    out = args.out or f"outputs/experiments/pretrain{quick}"
+    steps = 4 if args.quick else 5000
+    finals = run_pilot(protocol, out, results, workers=args.workers, steps=steps)
+    for name, loss in finals.items():
+        print(f"{name}: final loss {loss:.3f}")
+    print(f"results: {results} (pilot_loss.png)")
     return 0

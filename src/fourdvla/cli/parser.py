@@ -272,7 +272,16 @@ def add_experiments(commands) -> None:
         "3x longer",
     )
     exp.add_argument(
-        "name", choices=("chaos", "chaos-long", "mvbench", "history", "history-budget")
+        "name",
+        choices=(
+            "chaos",
+            "chaos-long",
+            "mvbench",
+            "history",
+            "history-budget",
+            "pretrain",
+            "pretrain-pilot",
+        ),
     )
     exp.add_argument("--out", default="", help="recordings, runs and evaluations")
     exp.add_argument("--results", default="", help="one JSON per finished run, then the summary")

@@ -33,8 +33,9 @@ import numpy as np
 from fourdvla.data.episode import Episode, EpisodeReader
 from fourdvla.data.store import EpisodeStore
 from fourdvla.jobs import Resources, row, run
-from fourdvla.sim.cameras import DEFAULT_CAMERAS
-from fourdvla.sim.env import CONTROL_HZ, find_task, render_mode, rig_env
+from fourdvla.sim.cameras import DEFAULT_CAMERAS, LIBERO_TABLETOP_RIG, RandomViews
+from fourdvla.sim.env import CONTROL_HZ, LiberoEnv, find_task, render_mode, rig_env
+from fourdvla.sim.rig import scene_rig
 from fourdvla.sim.rollout import render_states, rollout
 
 NOOP_THRESHOLD = 1e-4
@@ -72,26 +73,31 @@ def libero_episode(env, states, actions, steps, success: bool, **metadata) -> Ep
     )
 
 
-def _simulator(resources: Resources, suite, task, cameras, rig, height, width, render=(True, True)):
+def _simulator(
+    resources: Resources, suite, task, cameras, rig, height, width, render=(True, True), views=None
+):
     """The worker's simulator for these cameras, kept while they stay the same; ``render`` is
-    the render mode's (antialias, reflections). It resets in place (``hard_reset=False``):
-    recording and re-rendering set every state themselves."""
+    the render mode's (antialias, reflections); ``views`` (``RandomViews``) adds its cameras,
+    which each job then poses. It resets in place (``hard_reset=False``): recording and
+    re-rendering set every state themselves."""
     antialias, reflections = render
-    key = (suite, task, tuple(cameras), tuple(rig), height, width, render)
+    key = (suite, task, tuple(cameras), tuple(rig), height, width, render, views)
+    options = {
+        "height": height,
+        "width": width,
+        "hard_reset": False,
+        "antialias": antialias,
+        "reflections": reflections,
+    }
+    if views is None:
+        return resources.get("env", key, lambda: rig_env(suite, task, cameras, rig, **options))
+    names = (*cameras, *views.names())
+    # Posed anywhere for now: each episode moves them to its own draw (``record``).
+    placeholder = views.draw(LIBERO_TABLETOP_RIG, "placeholder")
     return resources.get(
         "env",
         key,
-        lambda: rig_env(
-            suite,
-            task,
-            cameras,
-            rig,
-            height=height,
-            width=width,
-            hard_reset=False,
-            antialias=antialias,
-            reflections=reflections,
-        ),
+        lambda: LiberoEnv(suite, task, cameras=names, extra_cameras=placeholder, **options),
     )
 
 
@@ -108,6 +114,8 @@ class RecordJob:
         cameras: camera names to render; rig: MV-Bench azimuths to add as cameras ``mv_<az>``.
         height / width: image size in pixels.
         antialias / reflections: the render mode (``LiberoEnv``; both False: the fast mode).
+        views: cameras drawn at random around the scene's rig for this episode (named
+            ``pv_0``, ...; the draw is the job's name's), rendered beside ``cameras``.
         actions: (T, 7) project actions to replay instead of running the expert.
         keep_failed: also store expert rollouts that fail the task (dropped by default).
     """
@@ -122,6 +130,7 @@ class RecordJob:
     width: int = 128
     antialias: bool = True
     reflections: bool = True
+    views: RandomViews | None = None
     seed: int = 0
     actions: np.ndarray | None = field(default=None, compare=False)
     keep_failed: bool = False
@@ -148,8 +157,22 @@ def record(job: RecordJob, resources: Resources | None = None) -> dict:
         return row("present", name=job.name)
     render = (job.antialias, job.reflections)
     env = _simulator(
-        resources, job.suite, job.task, job.cameras, job.rig, job.height, job.width, render
+        resources,
+        job.suite,
+        job.task,
+        job.cameras,
+        job.rig,
+        job.height,
+        job.width,
+        render,
+        job.views,
     )
+    drawn = {}
+    if job.views is not None:  # this episode's own views, recorded with it
+        specs = job.views.draw(scene_rig(env), job.name)
+        env.move_cameras(specs)
+        # per camera: position and look-at point (world frame, metres), vertical fov (degrees)
+        drawn = {"views": {v.name: [*v.position, *v.target, v.fovy] for v in specs}}
     episode = rollout(env, job.init_state, job.seed, job.actions)
     steps = len(episode.actions)
     if not episode.success and job.actions is None and not job.keep_failed:
@@ -166,6 +189,7 @@ def record(job: RecordJob, resources: Resources | None = None) -> dict:
             source="replay" if job.actions is not None else "fourdvla.sim.expert",
             init_state=job.init_state,
             seed=job.seed,
+            **drawn,
         ),
     )
     return row("written", name=job.name, success=bool(episode.success), steps=steps)

@@ -35,6 +35,7 @@ from fourdvla.experiments.results import (
     crashes,
     pooled,
     seed_test,
+    subset,
     tests_table,
 )
 from fourdvla.sim.cameras import TEST_AZIMUTHS, view_name
@@ -106,16 +107,8 @@ def report(protocol: MVBenchProtocol, results: str | Path) -> dict:
 
 
 def _subset(result: dict, azimuths) -> dict:
-    """One run's counts restricted to some views."""
-    names = {view_name(a) for a in azimuths}
-    per_view = {v: c for v, c in result["per_view"].items() if v in names}
-    return {
-        "seed": result["seed"],
-        "crashed": result.get("crashed"),
-        "successes": sum(k for k, _ in per_view.values()),
-        "episodes": sum(n for _, n in per_view.values()),
-        "per_view": per_view,
-    }
+    """One run's counts restricted to some rig views."""
+    return subset(result, [view_name(a) for a in azimuths])
 
 
 def summarise(protocol: MVBenchProtocol, folder: ResultsFolder) -> dict:

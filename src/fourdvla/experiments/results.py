@@ -102,6 +102,18 @@ def pooled(results: list[dict], by: str = "view") -> dict:
     }
 
 
+def subset(result: dict, views) -> dict:
+    """One run's counts restricted to some views (camera names), for ``pooled``."""
+    per_view = {v: c for v, c in result["per_view"].items() if v in set(views)}
+    return {
+        "seed": result["seed"],
+        "crashed": result.get("crashed"),
+        "successes": sum(k for k, _ in per_view.values()),
+        "episodes": sum(n for _, n in per_view.values()),
+        "per_view": per_view,
+    }
+
+
 def seed_rates(cell: dict) -> list[float]:
     """A pooled cell's per-seed success rates, in percent."""
     return [100 * k / n for k, n in cell["per_seed"].values() if n]

@@ -98,6 +98,18 @@ BACKBONES = {
         },
         {**_qwen2(64, 2, 4, 2, 128, tie=False), "vocab_size": 0},
     ),
+    # Small: tiny twice as wide and deep, for corpora of many tasks (the pretraining
+    # experiment measures whether tiny's loss needs it); about 4x tiny's step time.
+    "small": _internvl(
+        {
+            **_INTERNVIT_300M,
+            "hidden_size": 128,
+            "num_hidden_layers": 4,
+            "num_attention_heads": 4,
+            "intermediate_size": 256,
+        },
+        {**_qwen2(128, 4, 4, 2, 256, tie=False), "vocab_size": 0},
+    ),
 }
 
 

@@ -18,6 +18,7 @@ the simulator's world frame, metres.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -71,6 +72,52 @@ class Rig:
         if azimuths is None:
             azimuths = sorted({*TRAIN_AZIMUTHS, *TEST_AZIMUTHS})
         return [self.camera(a) for a in azimuths]
+
+
+@dataclass(frozen=True)
+class RandomViews:
+    """Views drawn at random around a scene's rig (``sim.rig.scene_rig``), as a multi-camera
+    data set's many set-ups: ``count`` cameras named ``pv_0``, ``pv_1``, ... per episode, each at
+    an azimuth drawn uniformly in ``azimuth_deg`` (degrees from the scene's front camera,
+    counter-clockwise seen from above), at the rig's radius times a factor in ``radius_scale``
+    and its height plus an offset in ``height_offset_m`` (metres), looking at the rig's aim point
+    moved by up to ``look_at_jitter_m`` in x and y, with a vertical field of view in
+    ``fovy_deg``. The draw is fixed by ``seed`` and the episode's key."""
+
+    count: int = 3
+    azimuth_deg: tuple[float, float] = (-135.0, 135.0)
+    radius_scale: tuple[float, float] = (0.8, 1.2)
+    height_offset_m: tuple[float, float] = (-0.15, 0.15)
+    look_at_jitter_m: float = 0.05
+    fovy_deg: tuple[float, float] = (40.0, 50.0)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.count < 1:
+            raise ValueError(f"count: at least one view, got {self.count}")
+        for name in ("azimuth_deg", "radius_scale", "height_offset_m", "fovy_deg"):
+            low, high = getattr(self, name)
+            if low > high:
+                raise ValueError(f"{name}: ({low}, {high}) is not a range")
+
+    def names(self) -> tuple[str, ...]:
+        return tuple(f"pv_{i}" for i in range(self.count))
+
+    def draw(self, rig: Rig, key: str) -> list[CameraSpec]:
+        """The views of the episode ``key`` around ``rig`` (world frame, metres)."""
+        digest = hashlib.sha256(f"{self.seed}:{key}".encode()).digest()
+        rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
+        views = []
+        for name in self.names():
+            a = np.deg2rad(rng.uniform(*self.azimuth_deg))
+            radius = rig.radius * rng.uniform(*self.radius_scale)
+            height = rig.height + rng.uniform(*self.height_offset_m)
+            jitter = rng.uniform(-self.look_at_jitter_m, self.look_at_jitter_m, 2)
+            cx, cy, cz = rig.look_at
+            target = (cx + jitter[0], cy + jitter[1], cz)
+            position = (cx + radius * np.cos(a), cy + radius * np.sin(a), height)
+            views.append(CameraSpec(name, position, target, float(rng.uniform(*self.fovy_deg))))
+        return views
 
 
 def view_name(azimuth: float) -> str:

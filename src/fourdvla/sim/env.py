@@ -366,6 +366,19 @@ class LiberoEnv:
         for spec in self.extra_cameras:
             cam = self.sim.model.camera_name2id(spec.name)
             self.sim.model.cam_pos[cam], self.sim.model.cam_quat[cam] = spec.mujoco_pose()
+            self.sim.model.cam_fovy[cam] = spec.fovy
+
+    def move_cameras(self, specs: Sequence[CameraSpec]) -> None:
+        """Give added cameras new poses and fields of view (``specs`` by the cameras' names),
+        from the next reset or state set on: one simulator renders each episode of a
+        multi-view recording from its own views."""
+        known = {c.name for c in self.extra_cameras}
+        unknown = sorted({s.name for s in specs} - known)
+        if unknown:
+            raise ValueError(f"specs: {unknown} are not added cameras (have {sorted(known)})")
+        moved = {s.name: s for s in specs}
+        self.extra_cameras = tuple(moved.get(c.name, c) for c in self.extra_cameras)
+        self._place_extra_cameras()
 
     def reset(self, init_state: int = 0, seed: int | None = None, render: bool = True):
         """Reset to init state ``init_state`` (0..49), run the wait steps, return the observation

@@ -10,10 +10,28 @@ from pathlib import Path
 import numpy as np
 
 from fourdvla.geometry import project
-from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG, TEST_AZIMUTHS, TRAIN_AZIMUTHS
+from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG, TEST_AZIMUTHS, TRAIN_AZIMUTHS, Rig
 from fourdvla.sim.env import rig_env
 
 WORKSPACE_MARGIN = 0.05  # metres around the movable objects' footprint
+
+
+def scene_rig(env, camera: str = "agentview") -> Rig:
+    """The rig of a scene, as the MV-Bench rig is built: ``camera`` (the scene's front view)
+    swept around the vertical axis through the point where its optical axis meets the work
+    surface (the table top, or the floor of a floor scene: LIBERO's ``workspace_offset``). Aim
+    point, radius and height in the world frame, metres; the camera's field of view."""
+    model = env.sim.model
+    cam = model.camera_name2id(camera)
+    env.sim.forward()
+    position = np.array(env.sim.data.cam_xpos[cam])
+    axis = -env.sim.data.cam_xmat[cam].reshape(3, 3)[:, 2]  # MuJoCo cameras look along -z
+    surface = float(env.raw.workspace_offset[2])
+    if axis[2] >= 0:
+        raise ValueError(f"camera: {camera} does not look down at the work surface")
+    aim = position + axis * (surface - position[2]) / axis[2]
+    radius = float(np.hypot(*(position[:2] - aim[:2])))
+    return Rig(tuple(float(v) for v in aim), radius, float(position[2]), float(model.cam_fovy[cam]))
 
 
 def workspace_visibility(env, camera: str, tolerance: float = 0.02, grid: int = 24) -> float:

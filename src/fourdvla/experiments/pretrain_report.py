@@ -1,0 +1,288 @@
+"""The pretraining experiment's report: each arm's success by offset from the training views,
+pooled over seeds with exact intervals, the seed-level tests of the goals set before any run,
+the dose-response plot of the four arms and the pretraining loss curves of both models.
+
+The goals (fixed with the protocol; an unmet goal is reported as such):
+
+1. pretraining + 3D above 3D from scratch in-view, seed-level p < 0.05;
+2. pretraining + 3D above pretraining + RGB in-view and cross-view (seed-level p < 0.05);
+3. cross-view, the pretrained 3D model at least 25% and at least 10 points above the
+   pretrained RGB model;
+4. the paper's ordering in-view: pretraining + 3D > 3D from scratch > neither.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from fourdvla.experiments.common import ARMS
+from fourdvla.experiments.results import (
+    ResultsFolder,
+    crashes,
+    pooled,
+    seed_test,
+    subset,
+    tests_table,
+)
+
+if TYPE_CHECKING:  # the protocol's module runs the experiment with this one's report
+    from fourdvla.experiments.pretrain import PretrainProtocol
+
+INITS = ("scratch", "pretrained")  # fine-tuned from: the architecture's init, the pretraining
+LABELS = {
+    "scratch-rgb": "RGB from scratch (neither)",
+    "scratch-3d": "RGB-D spatial tokens from scratch (3D only)",
+    "pretrained-rgb": "RGB pretrained",
+    "pretrained-3d": "RGB-D spatial tokens pretrained (pretraining + 3D)",
+}
+ALPHA = 0.05
+
+
+def report(protocol: PretrainProtocol, results: str | Path) -> dict:
+    """Summarise the runs in ``results`` without running any."""
+    return summarise(protocol, ResultsFolder(results, protocol, "pretrain"))
+
+
+def arm_cells(protocol: PretrainProtocol, folder: ResultsFolder, demos: int) -> dict:
+    """arm -> {"offset<d>": pooled cell, "in_view", "cross_view"} over the finished seeds."""
+    groups = protocol.view_groups()
+    cross = [v for d, names in groups.items() if d >= 15 for v in names]
+    cells = {}
+    for init in INITS:
+        for arm in ARMS:
+            found = [folder.load(protocol.run_name(init, arm, demos, s)) for s in protocol.seeds]
+            runs = [r for r in found if r is not None]
+            if not runs:
+                continue
+            cell = {
+                f"offset{d}": pooled([subset(r, names) for r in runs])
+                for d, names in groups.items()
+            }
+            cell["in_view"] = cell["offset0"]
+            if cross:
+                cell["cross_view"] = pooled([subset(r, cross) for r in runs])
+            cells[f"{init}-{arm}"] = cell
+    return cells
+
+
+def goals(cells: dict) -> dict[str, dict]:
+    """The goals' tests and whether each is met (None: an arm it needs has not run)."""
+
+    def test(a, b, part):
+        if a in cells and b in cells and part in cells[a]:
+            return seed_test(cells[a][part], cells[b][part])
+        return None
+
+    def above(t):
+        """Seed-level: the difference positive and Welch's p below ALPHA (None: untestable,
+        one seed a side)."""
+        if t["welch_p"] is None:
+            return None
+        return t["difference_points"] > 0 and t["welch_p"] < ALPHA
+
+    out = {}
+    t1 = test("pretrained-3d", "scratch-3d", "in_view")
+    out["1 pretraining + 3D above 3D from scratch, in-view"] = {
+        "test": t1,
+        "met": above(t1) if t1 else None,
+    }
+    t2 = [test("pretrained-3d", "pretrained-rgb", part) for part in ("in_view", "cross_view")]
+    verdicts = [None if t is None else above(t) for t in t2]
+    met2 = None if None in verdicts else all(verdicts)
+    out["2 pretraining + 3D above pretraining + RGB, in-view and cross-view"] = {
+        "tests": t2,
+        "met": met2,
+    }
+    if {"pretrained-3d", "pretrained-rgb"} <= set(cells) and "cross_view" in cells["pretrained-3d"]:
+        a = cells["pretrained-3d"]["cross_view"]["pc_success"]
+        b = cells["pretrained-rgb"]["cross_view"]["pc_success"]
+        out["3 cross-view: pretrained 3D >= 25% and >= 10 points above pretrained RGB"] = {
+            "pretrained_3d": a,
+            "pretrained_rgb": b,
+            "met": a >= 25 and a - b >= 10,
+        }
+    order = ("pretrained-3d", "scratch-3d", "scratch-rgb")
+    if set(order) <= set(cells):
+        rates = [cells[name]["in_view"]["seed_mean"] for name in order]
+        out["4 ordering in-view: pretraining + 3D > 3D only > neither"] = {
+            "seed_means": dict(zip(order, rates, strict=True)),
+            "met": rates[0] > rates[1] > rates[2],
+        }
+    return out
+
+
+def comparisons(cells: dict) -> dict[str, dict]:
+    """Every pair the goals and the paper's table compare, in-view and cross-view."""
+    pairs = (
+        ("pretrained-3d", "scratch-3d"),
+        ("pretrained-3d", "pretrained-rgb"),
+        ("scratch-3d", "scratch-rgb"),
+        ("pretrained-rgb", "scratch-rgb"),
+    )
+    tests = {}
+    for part in ("in_view", "cross_view"):
+        for a, b in pairs:
+            if a in cells and b in cells and part in cells[a]:
+                tests[f"{a} - {b}, {part.replace('_', '-')}"] = seed_test(
+                    cells[a][part], cells[b][part]
+                )
+    return tests
+
+
+def pretraining_losses(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
+    """arm -> each finished seed's pretraining loss curve."""
+    out = {}
+    for arm in ARMS:
+        runs = [folder.load(protocol.pretrain_name(arm, s)) for s in protocol.seeds]
+        out[arm] = {str(r["seed"]): r["losses"] for r in runs if r is not None}
+    return out
+
+
+def summarise(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
+    """summary.json, table.md and the two plots from every finished run."""
+    by_demos = {demos: arm_cells(protocol, folder, demos) for demos in protocol.demos}
+    losses = pretraining_losses(protocol, folder)
+    summary = {
+        "experiment": "pretrain",
+        "protocol_id": folder.id,
+        "complete": all(
+            cells.get(f"{i}-{a}", {}).get("in_view", {}).get("seeds") == len(protocol.seeds)
+            for cells in by_demos.values()
+            for i in INITS
+            for a in ARMS
+        ),
+        "view_groups": {str(d): list(v) for d, v in protocol.view_groups().items()},
+        "demos": {
+            str(d): {"arms": cells, "tests": comparisons(cells), "goals": goals(cells)}
+            for d, cells in by_demos.items()
+        },
+        "pretraining_final_loss": {
+            arm: {seed: curve["loss"][-1] for seed, curve in curves.items()}
+            for arm, curves in losses.items()
+        },
+    }
+    folder.root.mkdir(parents=True, exist_ok=True)
+    (folder.root / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (folder.root / "table.md").write_text(table(protocol, summary))
+    dose_plot(protocol, by_demos, folder.root / "dose_response.png")
+    loss_plot(losses, folder.root / "pretraining_loss.png")
+    return summary
+
+
+def table(protocol: PretrainProtocol, summary: dict) -> str:
+    offsets = list(protocol.view_groups())
+    head = [f"{d}°" if d else "in-view (0°)" for d in offsets] + ["cross-view (15°, 30°)"]
+    lines = []
+    for demos, part in summary["demos"].items():
+        lines += [
+            f"### Fine-tuned on {demos} target demonstrations",
+            "",
+            "| arm | " + " | ".join(head) + " | seeds | crashed |",
+            "|---" * (len(head) + 3) + "|",
+        ]
+        for name, cell in part["arms"].items():
+            row = []
+            for key in [f"offset{d}" for d in offsets] + ["cross_view"]:
+                c = cell.get(key)
+                row.append(
+                    "-"
+                    if c is None
+                    else f"{c['successes']}/{c['episodes']} = {c['pc_success']:.0f}% "
+                    f"({c['ci95'][0]:.0f}-{c['ci95'][1]:.0f})"
+                )
+            seeds = cell["in_view"]["seeds"]
+            lines.append(
+                f"| {name} | " + " | ".join(row) + f" | {seeds} | {crashes(cell['in_view'])} |"
+            )
+        lines += ["", tests_table(part["tests"]), "Goals (set before any run):", ""]
+        for goal, result in part["goals"].items():
+            met = {True: "met", False: "not met", None: "not yet testable"}[result["met"]]
+            lines.append(f"- {goal}: **{met}**")
+        lines.append("")
+    finals = summary["pretraining_final_loss"]
+    lines.append(
+        "Pretraining loss at the last step, per seed: "
+        + "; ".join(
+            f"{arm} " + ", ".join(f"{v:.3f}" for v in seeds.values())
+            for arm, seeds in finals.items()
+            if seeds
+        )
+    )
+    return "\n".join(lines) + "\n"
+
+
+def dose_plot(protocol: PretrainProtocol, by_demos: dict, path: Path) -> None:
+    """Success (pooled over seeds, 95% intervals) against the offset from the nearest training
+    view, the four arms, one panel per number of target demonstrations."""
+    import matplotlib  # the sim extra
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    offsets = list(protocol.view_groups())
+    fig, axes = plt.subplots(1, len(by_demos), figsize=(5.2 * len(by_demos), 3.8), squeeze=False)
+    for ax, (demos, cells) in zip(axes[0], by_demos.items(), strict=True):
+        for i, (name, cell) in enumerate(cells.items()):
+            x = np.array(offsets, dtype=float) + (i - 1.5) * 0.35
+            rate = np.array([cell[f"offset{d}"]["pc_success"] for d in offsets])
+            low = rate - np.array([cell[f"offset{d}"]["ci95"][0] for d in offsets])
+            high = np.array([cell[f"offset{d}"]["ci95"][1] for d in offsets]) - rate
+            ax.errorbar(x, rate, yerr=[low, high], marker="o", capsize=3, label=LABELS[name])
+        ax.set_xticks(offsets)
+        ax.set_xlabel("degrees from the nearest training view")
+        ax.set_ylabel("closed-loop success (%)")
+        ax.set_ylim(-3, 103)
+        ax.set_title(f"fine-tuned on {demos} demonstrations (95% intervals)", fontsize=10)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def loss_plot(losses: dict, path: Path) -> None:
+    """Both pretraining losses, each seed's curve."""
+    import matplotlib  # the sim extra
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for color, (arm, curves) in zip(("C0", "C1"), losses.items(), strict=True):
+        for i, curve in enumerate(curves.values()):
+            label = f"{'RGB-D spatial tokens' if ARMS[arm] else 'RGB'}" if i == 0 else None
+            ax.plot(curve["step"], curve["loss"], color=color, alpha=0.7, lw=1, label=label)
+    ax.set_yscale("log")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("training loss (normalised actions)")
+    ax.set_title("Pretraining on the cross-scene corpus (each line a seed)", fontsize=10)
+    if any(losses.values()):
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def pilot_plot(losses: dict[str, dict], path: Path) -> None:
+    """The pilot's pretraining losses (run name -> its loss curve), smoothed over 10 logged
+    points, to read the length and size off."""
+    import matplotlib  # the sim extra
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for name, curve in losses.items():
+        loss = np.convolve(curve["loss"], np.ones(10) / 10, mode="valid")
+        ax.plot(curve["step"][9:], loss, label=name)
+    ax.set_yscale("log")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("training loss, running mean of 10 logs")
+    ax.set_title("Pretraining pilot (seed 100, not a protocol seed)", fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

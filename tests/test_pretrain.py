@@ -1,0 +1,136 @@
+"""The pretraining experiment in its quick form, end to end: the cross-scene corpus from views
+drawn around each scene, two pretrained models, four fine-tuned arms evaluated in-view and off
+the training views, the results, the goals and the plots; and its parts against independent
+computations."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero.libero", reason="needs the sim extra")
+
+from fourdvla.data.store import EpisodeStore
+from fourdvla.experiments.pretrain import PretrainProtocol, run_pretrain
+from fourdvla.experiments.pretrain_report import goals
+from fourdvla.experiments.results import protocol_id
+from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG, TRAIN_AZIMUTHS, RandomViews
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pretrain")
+    summary = run_pretrain(
+        PretrainProtocol.quick(), root / "out", root / "results", workers=0, progress=False
+    )
+    return root, summary
+
+
+def test_quick_pretrains_two_models_and_fine_tunes_four_arms(quick):
+    root, summary = quick
+    results, runs = root / "results", root / "out" / "runs"
+    names = {p.stem for p in results.glob("*_seed0.json")}
+    assert names == {
+        "pretrain-rgb_seed0",
+        "pretrain-3d_seed0",
+        *(f"{i}-{a}_demos2_seed0" for i in ("scratch", "pretrained") for a in ("rgb", "3d")),
+    }
+    assert summary["complete"]
+    # Pretraining read the corpus's drawn views under full-circle chaos; the RGB and the 3D
+    # model differ in the spatial embedding only.
+    rgb, spatial = (
+        json.loads((runs / f"pretrain-{a}_seed0" / "recipe.json").read_text())
+        for a in ("rgb", "3d")
+    )
+    assert rgb["view_pool"] == ["pv_0", "pv_1"] and rgb["chaos_rotation_deg"] == 180.0
+    assert {k: v for k, v in rgb.items() if k != "model"} == {
+        k: v for k, v in spatial.items() if k != "model"
+    }
+    assert rgb["model"] == {**spatial["model"], "spatial": False}
+    # The pretrained arms start from their own arm's pretrained model, the others from scratch.
+    tuned = json.loads((runs / "pretrained-3d_demos2_seed0" / "recipe.json").read_text())
+    assert (
+        tuned["init_from"].endswith("pretrain-3d_seed0/model") and tuned["chaos_rotation_deg"] == 0
+    )
+    assert (
+        json.loads((runs / "scratch-3d_demos2_seed0" / "recipe.json").read_text())["init_from"]
+        == ""
+    )
+    # Fine-tuned arms: every view of the protocol, per-episode records, no crash; the
+    # pretraining runs carry their loss curves.
+    run = json.loads((results / "pretrained-3d_demos2_seed0.json").read_text())
+    assert set(run["per_view"]) == {"mv_000", "mv_060", "mv_005", "mv_030"} and run["crashed"] == 0
+    assert (
+        len((results / "pretrained-3d_demos2_seed0.episodes.jsonl").read_text().splitlines()) == 4
+    )
+    assert json.loads((results / "pretrain-3d_seed0.json").read_text())["losses"]["step"] == [4]
+    cells = summary["demos"]["2"]["arms"]
+    assert set(cells) == {"scratch-rgb", "scratch-3d", "pretrained-rgb", "pretrained-3d"}
+    assert set(cells["scratch-rgb"]) == {"offset0", "offset5", "offset30", "in_view", "cross_view"}
+    for plot in ("dose_response.png", "pretraining_loss.png"):
+        assert (results / plot).stat().st_size > 1000
+    assert "### Fine-tuned on 2 target demonstrations" in (results / "table.md").read_text()
+
+
+def test_the_corpus_is_drawn_around_each_scene_in_the_fast_mode(quick):
+    root, _ = quick
+    store = EpisodeStore(root / "out" / "episodes-corpus")
+    assert set(store.index) == {"libero_spatial_task01_init00", "libero_object_task00_init00"}
+    for name in store.index:
+        with store.open(name) as reader:
+            assert reader.metadata["render_mode"] == "fast" and reader.cameras == ["pv_0", "pv_1"]
+            # The poses the renders used are the ones the episode records it drew.
+            drawn = reader.metadata["views"]["pv_0"]
+            pose = reader.frame("pv_0", 0)["cam_to_base"]
+            base = -0.66 if "spatial" in name else -0.6  # the robot base's x in the world
+            assert pose[0, 3] + base == pytest.approx(drawn[0], abs=1e-3)
+
+
+def test_random_views_are_reproducible_and_within_their_ranges():
+    views = RandomViews(count=3, seed=5)
+    a, b = views.draw(LIBERO_TABLETOP_RIG, "ep"), views.draw(LIBERO_TABLETOP_RIG, "ep")
+    assert a == b and a != views.draw(LIBERO_TABLETOP_RIG, "other")
+    assert [v.name for v in a] == ["pv_0", "pv_1", "pv_2"]
+    rig = LIBERO_TABLETOP_RIG
+    many = [v for i in range(200) for v in views.draw(rig, f"ep{i}")]
+    cx, cy, _ = rig.look_at
+    azimuth = np.degrees([np.arctan2(v.position[1] - cy, v.position[0] - cx) for v in many])
+    radius = np.array([np.hypot(v.position[0] - cx, v.position[1] - cy) for v in many])
+    assert azimuth.min() >= -135 and azimuth.max() <= 135 and np.ptp(azimuth) > 250
+    assert (radius >= 0.8 * rig.radius - 1e-9).all() and (radius <= 1.2 * rig.radius + 1e-9).all()
+    assert all(40 <= v.fovy <= 50 for v in many)
+    with pytest.raises(ValueError, match="azimuth_deg"):
+        RandomViews(azimuth_deg=(10, -10))
+
+
+def test_the_protocol_offsets_and_goals():
+    protocol = PretrainProtocol()
+    groups = protocol.view_groups()
+    assert list(groups) == [0, 5, 10, 15, 30]
+    assert set(groups[0]) == {f"mv_{a:03d}" for a in TRAIN_AZIMUTHS}
+    assert set(groups[15]) == {"mv_015", "mv_045", "mv_075", "mv_105"}
+    assert protocol.offset(345) == 15 and protocol.offset(125) == 5
+    assert protocol_id(dataclasses.replace(protocol, seeds=(0,))) != protocol_id(protocol)
+    with pytest.raises(ValueError, match="render as the corpus"):
+        PretrainProtocol(target=dataclasses.replace(protocol.target, reflections=True))
+
+    def cell(counts):
+        k, n = sum(counts), 18 * len(counts)
+        return {
+            "per_seed": {str(i): [c, 18] for i, c in enumerate(counts)},
+            "pc_success": 100 * k / n,
+            "seed_mean": 100 * k / n,
+        }
+
+    cells = {
+        "pretrained-3d": {"in_view": cell([15, 16, 14]), "cross_view": cell([9, 8, 10])},
+        "pretrained-rgb": {"in_view": cell([8, 9, 7]), "cross_view": cell([2, 1, 3])},
+        "scratch-3d": {"in_view": cell([10, 12, 11]), "cross_view": cell([1, 0, 1])},
+        "scratch-rgb": {"in_view": cell([9, 8, 10]), "cross_view": cell([0, 0, 1])},
+    }
+    met = {name.split()[0]: result["met"] for name, result in goals(cells).items()}
+    assert met == {"1": True, "2": True, "3": True, "4": True}
+    cells["scratch-3d"]["in_view"] = cell([15, 16, 15])  # 3D from scratch as good: 1 and 4 fail
+    met = {name.split()[0]: result["met"] for name, result in goals(cells).items()}
+    assert met == {"1": False, "2": True, "3": True, "4": False}
