@@ -87,17 +87,4 @@ def test_a_run_folder_trained_with_another_recipe_is_refused(tmp_path):
     settings = DemoSettings.smoke(out=str(tmp_path / "demo"))
     with pytest.raises(ValueError, match=r"another recipe: batch_size 32 \(now 8\)"):
         run_demo(settings, progress=False)
-    assert not (tmp_path / "demo" / "episodes").exists()  # refused before recording
-
-
-def test_recordings_of_another_size_are_refused(tmp_path):
-    from test_data import make_episode
-
-    from fourdvla.data.store import EpisodeStore
-    from fourdvla.demo import DemoSettings, run_demo
-
-    store = EpisodeStore(tmp_path / "demo" / "episodes", create=True)
-    store.write("old", make_episode(steps=3, size=(48, 64), views=("agentview",)))
-    settings = DemoSettings.smoke(out=str(tmp_path / "demo"))
-    with pytest.raises(ValueError, match=r"recordings at \[\(48, 64\)\].*not 128 x 128"):
-        run_demo(settings, progress=False)
+    assert not list((tmp_path / "demo").glob("episodes*"))  # refused before recording

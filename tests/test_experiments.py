@@ -205,16 +205,27 @@ def test_recording_starts_no_worker_when_the_store_has_every_trajectory(tmp_path
     from fourdvla.data.store import EpisodeStore
     from fourdvla.experiments.common import Recording, record
 
-    recording = Recording(init_states=(0, 1), pool=(0, 60), views_per_trajectory=1)
+    recording = Recording(init_states=(0, 1), pool=(0, 60), views_per_trajectory=1, size=32)
+
+    def recorded(render_mode="no-msaa"):  # an episode as this recording would have made it
+        episode = make_episode(steps=3, size=(32, 32), views=("agentview",))
+        metadata = {**episode.metadata, "render_mode": render_mode}
+        cameras = {"mv_000": episode.cameras["agentview"]}
+        return dataclasses.replace(episode, cameras=cameras, metadata=metadata)
+
     store_dir = tmp_path / "episodes"
     store = EpisodeStore(store_dir, create=True)
     first, second = (job.name for job in recording.jobs(store_dir))
-    store.write(first, make_episode(steps=3))
+    store.write(first, recorded())
     # workers=-1 is refused by the worker pool, so a call that reaches it raises
     with pytest.raises(ValueError, match="workers: must be >= 0"):
         record(recording, store_dir, workers=-1, progress=False)
-    store.write(second, make_episode(steps=3))
+    store.write(second, recorded())
     record(recording, store_dir, workers=-1, progress=False)  # nothing missing: no pool
+    # One store never mixes render modes: an episode rendered otherwise is refused.
+    store.write(second, recorded("fast"))
+    with pytest.raises(ValueError, match=r"recorded otherwise \(render mode fast \(now no-msaa\)"):
+        record(recording, store_dir, workers=-1, progress=False)
 
 
 def test_seed_level_tests_against_a_direct_computation():
@@ -278,3 +289,15 @@ def test_a_crashing_evaluation_writes_no_results(tmp_path):
     evaluation = Evaluation(init_states=(40,), max_steps=2)
     with pytest.raises(CrashedEpisodes, match=r"1 of 1 episodes crashed \(1 x ValueError: state"):
         evaluate_run(checkpoint, tmp_path / "eval", (0,), recording, evaluation, 0, False)
+
+
+def test_recordings_that_differ_in_what_they_record_never_share_a_store(tmp_path):
+    from fourdvla.experiments.common import Recording, store_of
+
+    recording = Recording(init_states=(0, 1), pool=(0, 60), views_per_trajectory=1)
+    store = store_of(tmp_path, recording)
+    assert store == store_of(tmp_path, dataclasses.replace(recording))  # the same: shared
+    described = json.loads((store / "recording.json").read_text())
+    assert described["init_states"] == [0, 1] and described["size"] == 128
+    for change in ({"size": 64}, {"pool": (0, 120)}, {"reflections": False}, {"task": 1}):
+        assert store_of(tmp_path, dataclasses.replace(recording, **change)) != store

@@ -30,9 +30,8 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from fourdvla.data.store import EpisodeStore
 from fourdvla.experiments import MVBenchProtocol, mvbench, run_mvbench
-from fourdvla.experiments.common import LABELS, record
+from fourdvla.experiments.common import LABELS, record, store_of
 from fourdvla.train.trainer import check_recipe
 
 SEED = 0  # the training seed: the demo is one seed of the experiment, which has three
@@ -79,18 +78,6 @@ def loss_plot(metrics: dict[str, Path], path: Path) -> None:
     plt.close(fig)
 
 
-def _check_recordings(store: Path, size: int) -> None:
-    """Refuse recordings of another image size: the record stage would keep them by name."""
-    if not (store / "store.json").exists():
-        return
-    sizes = {tuple(s) for e in EpisodeStore(store).index.values() for s in e["cameras"].values()}
-    if sizes - {(size, size)}:
-        raise ValueError(
-            f"out: {store} holds recordings at {sorted(sizes)} (height, width), not "
-            f"{size} x {size}; use another --out"
-        )
-
-
 def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     """Record, train and evaluate both arms (each stage resuming), then write the report;
     returns ``results.json``'s content."""
@@ -100,10 +87,10 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
     runs = mvbench.runs_of(protocol, (SEED,))
     for run in runs:  # before recording: a refused run should cost nothing
         check_recipe(out / "runs" / run.train_dir, run.recipe)
-    _check_recordings(out / "episodes", protocol.recording.size)
+    store = store_of(out, protocol.recording)
 
     tick = time.perf_counter()
-    record(protocol.recording, out / "episodes", settings.workers, progress)
+    record(protocol.recording, store, settings.workers, progress)
     record_s = time.perf_counter() - tick
     summary = run_mvbench(protocol, out, report, settings.workers, progress)
 

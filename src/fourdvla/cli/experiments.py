@@ -6,22 +6,8 @@ import argparse
 from pathlib import Path
 
 from fourdvla.demo import DemoSettings, run_demo
-from fourdvla.experiments import (
-    ChaosProtocol,
-    HistoryProtocol,
-    MVBenchProtocol,
-    PretrainProtocol,
-    chaos,
-    history,
-    mvbench,
-    pretrain_report,
-    run_chaos,
-    run_history,
-    run_mvbench,
-    run_pretrain,
-)
+from fourdvla.experiments import registry
 from fourdvla.experiments.common import LABELS
-from fourdvla.experiments.pretrain import run_pilot
 
 
 def demo_command(args: argparse.Namespace) -> int:
@@ -51,49 +37,46 @@ def demo_command(args: argparse.Namespace) -> int:
 
 
 def experiment_command(args: argparse.Namespace) -> int:
-    """The paper's experiments, resumable run by run (``fourdvla.experiments``)."""
-    protocol_type, run, report = {
-        "chaos": (ChaosProtocol, run_chaos, chaos.report),
-        "chaos-long": (ChaosProtocol, run_chaos, chaos.report),
-        "mvbench": (MVBenchProtocol, run_mvbench, mvbench.report),
-        "history": (HistoryProtocol, run_history, history.report),
-        "history-budget": (HistoryProtocol, run_history, history.report),
-        "pretrain": (PretrainProtocol, run_pretrain, pretrain_report.report),
-    }.get(args.name, (PretrainProtocol, None, None))
-    if args.name == "pretrain-pilot":
-        return pilot_command(args)
-    if args.quick:
-        protocol = protocol_type.quick()
-    elif args.name == "history-budget":
-        protocol = HistoryProtocol.budget()
-    elif args.name == "chaos-long":
-        protocol = ChaosProtocol.long()
-    else:
-        protocol = protocol_type()
-    quick = "-quick" if args.quick else ""
-    results = args.results or f"results/{args.name}{quick}"
-    # chaos and mvbench share their data, as the two history experiments do theirs
-    store = {"history": "history", "pretrain": "pretrain"}.get(args.name.split("-")[0], "spatial")
-    out = args.out or f"outputs/experiments/{store}{quick}"
+    """The paper's experiments, resumable run by run (``fourdvla.experiments.registry``);
+    ``list`` names them, ``queue`` runs the driver's."""
+    if args.name == "list":
+        for experiment in registry.experiments().values():
+            queue = "" if experiment.queue is None else f" (driver, order {experiment.queue})"
+            print(f"{experiment.name:<16} {experiment.results():<28} {experiment.summary}{queue}")
+        return 0
+    if args.name == "queue":
+        return queue_command(args)
+    experiment = registry.get(args.name)
+    protocol = experiment.quick() if args.quick else experiment.protocol()
+    results = args.results or experiment.results(args.quick)
     if args.report:
-        summary = report(protocol, results)
+        summary = experiment.report(protocol, results)
     else:
+        out = args.out or experiment.out(args.quick)
         seeds = tuple(int(s) for s in args.seeds.split(",")) if args.seeds else None
-        summary = run(protocol, out, results, workers=args.workers, ablate=args.ablate, seeds=seeds)
-    print((Path(results) / "table.md").read_text(), end="")
+        summary = experiment.run(
+            protocol, out, results, workers=args.workers, ablate=args.ablate, seeds=seeds
+        )
+    table = Path(results) / "table.md"
+    if table.exists():
+        print(table.read_text(), end="")
     print(f"results: {results} ({'complete' if summary['complete'] else 'incomplete'})")
     return 0
 
 
-def pilot_command(args: argparse.Namespace) -> int:
-    """The pretraining pilot: loss curves that set the protocol's length and model size."""
-    protocol = PretrainProtocol.quick() if args.quick else PretrainProtocol()
-    quick = "-quick" if args.quick else ""
-    results = args.results or f"results/pretrain-pilot{quick}"
-    out = args.out or f"outputs/experiments/pretrain{quick}"
-    steps = 4 if args.quick else 5000
-    finals = run_pilot(protocol, out, results, workers=args.workers, steps=steps)
-    for name, loss in finals.items():
-        print(f"{name}: final loss {loss:.3f}")
-    print(f"results: {results} (pilot_loss.png)")
+def queue_command(args: argparse.Namespace) -> int:
+    """Every experiment the driver runs, in its order, one seed at a time (a run cut off
+    leaves whole seeds); finished runs are skipped."""
+    for experiment in registry.queued():
+        protocol = experiment.protocol()
+        for seed in protocol.seeds:
+            summary = experiment.run(
+                protocol,
+                experiment.out(),
+                experiment.results(),
+                workers=args.workers,
+                ablate=experiment.ablate,
+                seeds=(seed,),
+            )
+        print(f"{experiment.name}: {'complete' if summary['complete'] else 'incomplete'}")
     return 0

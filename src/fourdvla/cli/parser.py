@@ -267,21 +267,16 @@ def add_experiments(commands) -> None:
         commands,
         "experiment",
         "experiments:experiment_command",
-        help="the paper's experiments: coordinate chaos, MV-Bench, history and ablation arms; "
-        "history-budget: cheaper history tokens against the paper's; chaos-long: chaos trained "
-        "3x longer",
+        help="the paper's experiments, resumable run by run: coordinate chaos, MV-Bench, history "
+        "and its ablation arms, the history token budget, cross-scene pretraining",
     )
+    # Named, not listed here: the registry imports the experiments, and with them torch, which
+    # `fourdvla --help` must not wait for (`fourdvla experiment list` names them).
     exp.add_argument(
         "name",
-        choices=(
-            "chaos",
-            "chaos-long",
-            "mvbench",
-            "history",
-            "history-budget",
-            "pretrain",
-            "pretrain-pilot",
-        ),
+        help="an experiment (`fourdvla experiment list` names them: chaos, chaos-long, "
+        "history, history-budget, mvbench, pretrain, pretrain-pilot), `list`, or `queue` (every "
+        "experiment the driver runs, seed by seed)",
     )
     exp.add_argument("--out", default="", help="recordings, runs and evaluations")
     exp.add_argument("--results", default="", help="one JSON per finished run, then the summary")

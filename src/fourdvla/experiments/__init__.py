@@ -1,8 +1,9 @@
-"""The paper's experiments at the scale of one machine: coordinate-system chaos
-(``experiments.chaos``), MV-Bench in-view / cross-view (``experiments.mvbench``), and history and
-the ablation arms (``experiments.history``)."""
+"""The paper's experiments at the scale of one machine, each one module registered by name
+(``experiments.registry``): coordinate-system chaos (``chaos``), MV-Bench in-view / cross-view
+(``mvbench``), history and the ablation arms (``history``), cross-scene pretraining then
+fine-tuning (``pretrain``); what they share (``common``, ``results``)."""
 
-from fourdvla.experiments import chaos, history, mvbench, pretrain_report
+from fourdvla.experiments import chaos, history, mvbench, pretrain_report, registry
 from fourdvla.experiments.chaos import ChaosProtocol, run_chaos
 from fourdvla.experiments.history import HistoryProtocol, run_history
 from fourdvla.experiments.mvbench import MVBenchProtocol, run_mvbench
@@ -17,6 +18,7 @@ __all__ = [
     "history",
     "mvbench",
     "pretrain_report",
+    "registry",
     "run_chaos",
     "run_history",
     "run_mvbench",

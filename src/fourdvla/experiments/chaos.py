@@ -33,6 +33,7 @@ from fourdvla.experiments.common import (
     shown_arms,
     spatial_ablation,
 )
+from fourdvla.experiments.registry import Experiment, register
 from fourdvla.experiments.results import (
     ResultsFolder,
     crashes,
@@ -58,9 +59,11 @@ class ChaosProtocol(Protocol):
     @classmethod
     def long(cls) -> ChaosProtocol:
         """``fourdvla experiment chaos-long``: the same experiment trained for 3000 steps, not
-        1000. Registered after ``benchmarks/frame_tracking.py`` found the 3D model reading its
-        frame from its points only after 1000 steps (docs/results.md); nothing else changes."""
-        return cls(training=Training(steps=3000))
+        1000, at levels 0 and 3 (no rotation, and ±90 degrees). Registered after the
+        frame-tracking probe found the 3D model reading its frame from its points only after
+        1000 steps (docs/results.md); its levels were cut to these two after one of its runs,
+        to fit the budget beside the pretraining experiment."""
+        return cls(training=Training(steps=3000), levels=(0.0, 90.0))
 
     def run_dir(self, name: str) -> str:
         """The run and evaluation folder of a run: its name, with the step count for a variant
@@ -215,3 +218,30 @@ def plot(protocol: ChaosProtocol, cells: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+register(
+    Experiment(
+        "chaos",
+        "coordinate-system chaos: RGB against RGB-D spatial tokens at four chaos levels",
+        ChaosProtocol,
+        ChaosProtocol.quick,
+        run_chaos,
+        report,
+        recordings="spatial",
+        ablate=True,
+    )
+)
+register(
+    Experiment(
+        "chaos-long",
+        "coordinate-system chaos trained 3000 steps, levels 0 and 3",
+        ChaosProtocol.long,
+        ChaosProtocol.quick,
+        run_chaos,
+        report,
+        recordings="spatial",
+        queue=40,
+        ablate=True,
+    )
+)

@@ -16,14 +16,15 @@ import json
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from fourdvla.data.libero import RecordJob, record_all, recorded_otherwise
 from fourdvla.data.store import EpisodeStore
+from fourdvla.durable import write_atomic
 from fourdvla.eval import EvalSettings, evaluate_libero, evaluate_mvbench
 from fourdvla.eval.runner import checkpoint_hash
-from fourdvla.experiments.results import ADDED, ResultsFolder
+from fourdvla.experiments.results import ADDED, ResultsFolder, protocol_id
 from fourdvla.model import FourDVLA
 from fourdvla.sim.cameras import TRAIN_AZIMUTHS, view_name
 from fourdvla.train import Recipe, get_recipe, train
@@ -222,11 +223,12 @@ def run_all(
     part-run reads too). A run with a crashed episode raises ``CrashedEpisodes`` and writes no
     results file."""
     todo = [r for r in runs if folder.load(r.name) is None]
+    store = store_of(out, recording)
     if todo:
-        record(recording, out / "episodes", workers, progress)
+        record(recording, store, workers, progress)
     for run in todo:
         run_dir = out / "runs" / run.train_dir
-        train_s = train_run(run.recipe, out / "episodes", run_dir, progress)
+        train_s = train_run(run.recipe, store, run_dir, progress)
         counts, episodes = evaluate_run(
             run_dir / "model",
             out / "eval" / run.eval_dir,
@@ -292,9 +294,23 @@ class CrashedEpisodes(RuntimeError):
     measurement of the model, so no results file is written."""
 
 
+def store_of(out: Path, recording) -> Path:
+    """The episode store of ``recording`` under ``out``: named by the hash of what it records
+    (tasks, init states, views, size, render mode), so recordings that differ in any of these
+    never share a store, and experiments that record the same share one. ``recording.json``
+    in it says what it holds."""
+    store = Path(out) / f"episodes-{protocol_id(recording)}"
+    description = store / "recording.json"
+    if not description.exists():
+        store.mkdir(parents=True, exist_ok=True)
+        write_atomic(description, json.dumps(asdict(recording), indent=2) + "\n")
+    return store
+
+
 def record(recording: Recording, store: Path, workers: int, progress: bool) -> None:
     """Record the trajectories the store lacks; with none lacking, no simulator worker starts
-    (every resumed experiment, and the demo, which times this stage, call it again)."""
+    (every resumed experiment, and the demo, which times this stage, call it again). Episodes
+    already there that were recorded otherwise (another render mode or size) are refused."""
     recorded = EpisodeStore(store) if (store / "store.json").exists() else ()
     for job in (job for job in recording.jobs(store) if job.name in recorded):
         differ = recorded_otherwise(recorded, job)

@@ -35,6 +35,7 @@ from fourdvla.experiments.common import (
     run_all,
     seeds_to_run,
 )
+from fourdvla.experiments.registry import Experiment, register
 from fourdvla.experiments.results import (
     ADDED,
     ResultsFolder,
@@ -362,3 +363,30 @@ def plot(protocol: HistoryProtocol, cells: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+register(
+    Experiment(
+        "history",
+        "history: samplers, n and k, temporal codes, heads, proprioception",
+        HistoryProtocol,
+        HistoryProtocol.quick,
+        run_history,
+        report,
+        recordings="history",
+        queue=20,
+        ablate=True,
+    )
+)
+register(
+    Experiment(
+        "history-budget",
+        "cheaper history tokens against the paper's budget",
+        HistoryProtocol.budget,
+        HistoryProtocol.quick,
+        run_history,
+        report,
+        recordings="history",
+        ablate=True,
+    )
+)

@@ -30,6 +30,7 @@ from fourdvla.experiments.common import (
     seeds_to_run,
     spatial_ablation,
 )
+from fourdvla.experiments.registry import Experiment, register
 from fourdvla.experiments.results import (
     ResultsFolder,
     crashes,
@@ -228,3 +229,17 @@ def polar(protocol: MVBenchProtocol, arms: dict, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+register(
+    Experiment(
+        "mvbench",
+        "MV-Bench: in-view and cross-view success of RGB and RGB-D spatial tokens",
+        MVBenchProtocol,
+        MVBenchProtocol.quick,
+        run_mvbench,
+        report,
+        recordings="spatial",
+        queue=10,
+    )
+)

@@ -22,9 +22,10 @@ fine-tuned runs with their success per view and per-episode records), then ``sum
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+
+import numpy as np
 
 from fourdvla.data.libero import RecordJob
 from fourdvla.experiments.common import (
@@ -36,10 +37,12 @@ from fourdvla.experiments.common import (
     evaluate_run,
     record,
     seeds_to_run,
+    store_of,
     train_run,
     training_facts,
 )
-from fourdvla.experiments.pretrain_report import INITS, pilot_plot, summarise
+from fourdvla.experiments.pretrain_report import INITS, pilot_plot, report, summarise
+from fourdvla.experiments.registry import Experiment, register
 from fourdvla.experiments.results import ResultsFolder
 from fourdvla.sim.cameras import TEST_AZIMUTHS, RandomViews, view_name
 from fourdvla.train import get_recipe
@@ -238,9 +241,10 @@ def pretrain_run(protocol, folder, out: Path, arm: str, seed: int, workers, prog
     name = protocol.pretrain_name(arm, seed)
     run_dir = out / "runs" / name
     if folder.load(name) is None:
-        record(protocol.corpus, out / "episodes-corpus", workers, progress)
+        store = store_of(out, protocol.corpus)
+        record(protocol.corpus, store, workers, progress)
         recipe = protocol.pretraining.recipe(protocol.corpus, arm, seed)
-        train_s = train_run(recipe, out / "episodes-corpus", run_dir, progress)
+        train_s = train_run(recipe, store, run_dir, progress)
         facts = {"arm": arm, "seed": seed, "stage": "pretraining", "train_s": train_s}
         folder.save(name, facts | training_facts(run_dir))
     return run_dir
@@ -253,7 +257,7 @@ def finetune_run(protocol, folder, out: Path, init, arm, demos, seed, workers, p
     if folder.load(name) is not None:
         return
     recording = protocol.recording(demos)
-    store = out / f"episodes-target{demos}"
+    store = store_of(out, recording)
     record(recording, store, workers, progress)
     source = ""
     if init == "pretrained":
@@ -277,35 +281,104 @@ def finetune_run(protocol, folder, out: Path, init, arm, demos, seed, workers, p
 
 
 PILOT_SEED = 100  # not a protocol seed: the pilot sets the protocol's pretraining length and size
-PILOT_RUNS = (("tiny", "rgb"), ("tiny", "3d"), ("small", "3d"))
+
+
+@dataclass(frozen=True)
+class PilotProtocol:
+    """``fourdvla experiment pretrain-pilot``: the corpus pretrained for ``steps`` at
+    ``seed`` with each (preset, arm) of ``runs``, to read the protocol's pretraining length and
+    model size off their loss curves before any protocol run."""
+
+    corpus: Corpus = field(default_factory=Corpus)
+    pretraining: Pretraining = field(
+        default_factory=lambda: Pretraining(steps=5000, checkpoint_every=1000)
+    )
+    runs: tuple[tuple[str, str], ...] = (("tiny", "rgb"), ("tiny", "3d"), ("small", "3d"))
+    seed: int = PILOT_SEED
+    seeds: tuple[int, ...] = (PILOT_SEED,)
+
+    @classmethod
+    def quick(cls) -> PilotProtocol:
+        quick = PretrainProtocol.quick()
+        return cls(corpus=quick.corpus, pretraining=quick.pretraining, runs=(("tiny", "3d"),))
 
 
 def run_pilot(
-    protocol: PretrainProtocol,
+    protocol: PilotProtocol,
     out: str | Path,
     results: str | Path,
     workers: int = 2,
     progress: bool = True,
-    steps: int = 5000,
+    ablate: bool = False,
+    seeds: tuple[int, ...] | None = None,
 ) -> dict:
-    """``fourdvla experiment pretrain-pilot``: pretrain ``PILOT_RUNS`` (preset, arm) on the
-    protocol's corpus for ``steps`` at ``PILOT_SEED``, to read the length and the model size
-    off their loss curves before any protocol run. Writes one JSON per run (its loss curve) and
-    ``pilot_loss.png``; returns {run: final loss}."""
+    """Pretrain each pilot run (resumable); then ``report``. ``ablate`` and ``seeds`` are not
+    used (one seed, no ablation)."""
     out, folder = Path(out), ResultsFolder(results, protocol, "pretrain-pilot")
-    for preset, arm in PILOT_RUNS:
-        name = f"{preset}-{arm}_seed{PILOT_SEED}"
+    for preset, arm in protocol.runs:
+        name = f"{preset}-{arm}_seed{protocol.seed}"
         if folder.load(name) is not None:
             continue
-        record(protocol.corpus, out / "episodes-corpus", workers, progress)
-        pretraining = replace(protocol.pretraining, preset=preset, checkpoint_every=1000)
-        recipe = pretraining.recipe(protocol.corpus, arm, PILOT_SEED, steps=steps)
+        store = store_of(out, protocol.corpus)
+        record(protocol.corpus, store, workers, progress)
+        pretraining = replace(protocol.pretraining, preset=preset)
+        recipe = pretraining.recipe(protocol.corpus, arm, protocol.seed)
         run_dir = out / "pilot" / name
-        train_s = train_run(recipe, out / "episodes-corpus", run_dir, progress)
-        facts = {"preset": preset, "arm": arm, "seed": PILOT_SEED, "train_s": train_s}
+        train_s = train_run(recipe, store, run_dir, progress)
+        facts = {"preset": preset, "arm": arm, "seed": protocol.seed, "train_s": train_s}
         folder.save(name, facts | training_facts(run_dir))
-    curves = {p.stem: json.loads(p.read_text()) for p in sorted(folder.root.glob("*_seed*.json"))}
-    pilot_plot(
-        {name: run["losses"] for name, run in curves.items()}, folder.root / "pilot_loss.png"
+    return pilot_report(protocol, results)
+
+
+def pilot_report(protocol: PilotProtocol, results: str | Path) -> dict:
+    """``pilot_loss.png`` and ``table.md`` (each run's loss at every 1000th step) from the
+    finished pilot runs."""
+    folder = ResultsFolder(results, protocol, "pretrain-pilot")
+    runs = {f"{p}-{a}": folder.load(f"{p}-{a}_seed{protocol.seed}") for p, a in protocol.runs}
+    curves = {name: run["losses"] for name, run in runs.items() if run is not None}
+    folder.root.mkdir(parents=True, exist_ok=True)
+    pilot_plot(curves, folder.root / "pilot_loss.png")
+    (folder.root / "table.md").write_text(pilot_table(curves))
+    return {
+        "complete": len(curves) == len(protocol.runs),
+        "final_loss": {name: curve["loss"][-1] for name, curve in curves.items()},
+    }
+
+
+def pilot_table(curves: dict[str, dict]) -> str:
+    """Each pilot run's loss, the mean of the ten logged steps up to every 1000th."""
+    marks = sorted({s for c in curves.values() for s in c["step"] if s % 1000 == 0})
+    lines = [
+        "| run | " + " | ".join(f"step {m}" for m in marks) + " |",
+        "|---" * (len(marks) + 1) + "|",
+    ]
+    for name, curve in curves.items():
+        step, loss = np.array(curve["step"]), np.array(curve["loss"])
+        cells = [f"{loss[(step > m - 100) & (step <= m)].mean():.3f}" for m in marks]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+register(
+    Experiment(
+        "pretrain",
+        "cross-scene 4D pretraining, then fine-tuning: four arms, in-view to cross-view",
+        PretrainProtocol,
+        PretrainProtocol.quick,
+        run_pretrain,
+        report,
+        recordings="pretrain",
+        queue=30,
     )
-    return {name: run["losses"]["loss"][-1] for name, run in curves.items()}
+)
+register(
+    Experiment(
+        "pretrain-pilot",
+        "the pretraining pilot: loss curves that set the protocol's length and model size",
+        PilotProtocol,
+        PilotProtocol.quick,
+        run_pilot,
+        pilot_report,
+        recordings="pretrain",
+    )
+)

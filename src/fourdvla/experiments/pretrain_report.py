@@ -276,8 +276,9 @@ def pilot_plot(losses: dict[str, dict], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 3.8))
     for name, curve in losses.items():
-        loss = np.convolve(curve["loss"], np.ones(10) / 10, mode="valid")
-        ax.plot(curve["step"][9:], loss, label=name)
+        window = min(10, len(curve["loss"]))
+        loss = np.convolve(curve["loss"], np.ones(window) / window, mode="valid")
+        ax.plot(curve["step"][window - 1 :], loss, label=name)
     ax.set_yscale("log")
     ax.set_xlabel("optimizer step")
     ax.set_ylabel("training loss, running mean of 10 logs")
