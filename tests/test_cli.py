@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from fourdvla.cli import build_parser, experiments, main
+from fourdvla.cli import build_parser, main
 
 
 def test_smoke_run_prints_actions_and_timings(tmp_path, capsys):
@@ -95,27 +95,46 @@ def test_help_does_not_wait_for_torch():
     assert result.returncode == 0, result.stderr
 
 
-def test_experiment_runs_the_named_protocol_into_its_folders(tmp_path, monkeypatch, capsys):
+def test_the_registry_drives_the_experiment_command(tmp_path, monkeypatch, capsys):
+    """An experiment registered by a module is a command, with its folders, at once."""
+    from dataclasses import dataclass
+
+    from fourdvla.experiments import registry
+
+    @dataclass(frozen=True)
+    class Protocol:
+        seeds: tuple[int, ...] = (0, 1)
+        quick_run: bool = False
+
     calls = []
 
-    def run(protocol, out, results, workers, ablate, seeds):
-        calls.append((protocol, out, workers, ablate, seeds))
-        Path(results).mkdir(parents=True)
+    def run(protocol, out, results, workers, ablate, seeds, progress=True):
+        calls.append((protocol, out, results, workers, ablate, seeds))
+        Path(results).mkdir(parents=True, exist_ok=True)
         (Path(results) / "table.md").write_text("| arm | success |\n")
-        return {"complete": False}
+        return {"complete": seeds is None}
 
-    monkeypatch.setattr(experiments, "run_mvbench", run)
-    results = tmp_path / "results"
-    argv = ["experiment", "mvbench", "--quick", "--results", str(results), "--ablate"]
-    assert main([*argv, "--seeds", "0"]) == 0
-    assert calls == [
-        (experiments.MVBenchProtocol.quick(), "outputs/experiments/spatial-quick", 2, True, (0,))
-    ]
-    assert capsys.readouterr().out == f"| arm | success |\nresults: {results} (incomplete)\n"
-    # The long chaos variant shares the spatial recordings and keeps its results apart.
-    monkeypatch.setattr(experiments, "run_chaos", run)
+    def report(protocol, results):
+        return {"complete": True}
+
+    experiment = registry.Experiment(
+        "probe-test", "a test", Protocol, lambda: Protocol(quick_run=True), run, report, "probes"
+    )
+    monkeypatch.setitem(registry._REGISTERED, "probe-test", experiment)
     monkeypatch.chdir(tmp_path)
-    assert main(["experiment", "chaos-long"]) == 0
-    protocol, out = calls[-1][:2]
-    assert (protocol, out) == (experiments.ChaosProtocol.long(), "outputs/experiments/spatial")
-    assert (tmp_path / "results" / "chaos-long" / "table.md").exists()
+    assert main(["experiment", "probe-test", "--quick", "--seeds", "0", "--ablate"]) == 0
+    assert calls[-1] == (
+        Protocol(quick_run=True), "outputs/experiments/probes-quick", "results/probe-test-quick",
+        2, True, (0,),
+    )  # fmt: skip
+    assert capsys.readouterr().out == (
+        "| arm | success |\nresults: results/probe-test-quick (incomplete)\n"
+    )
+    assert main(["experiment", "probe-test", "--workers", "1"]) == 0
+    assert calls[-1][1:] == ("outputs/experiments/probes", "results/probe-test", 1, False, None)
+    capsys.readouterr()
+    assert main(["experiment", "list"]) == 0
+    listed = capsys.readouterr().out
+    assert "probe-test" in listed and "mvbench" in listed and "pretrain" in listed
+    assert main(["experiment", "no-such"]) == 2
+    assert "unknown 'no-such'; choose from chaos" in capsys.readouterr().err
