@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from fourdvla.cli import build_parser, main
+from fourdvla.jobs import BACKENDS, Backend
 
 
 def test_smoke_run_prints_actions_and_timings(tmp_path, capsys):
@@ -106,10 +107,11 @@ def test_the_registry_drives_the_experiment_command(tmp_path, monkeypatch, capsy
         seeds: tuple[int, ...] = (0, 1)
         quick_run: bool = False
 
-    calls = []
+    calls, backends = [], []
 
-    def run(protocol, out, results, workers, ablate, seeds, progress=True):
+    def run(protocol, out, results, workers, ablate, seeds, backend, progress=True):
         calls.append((protocol, out, results, workers, ablate, seeds))
+        backends.append(backend)
         Path(results).mkdir(parents=True, exist_ok=True)
         (Path(results) / "table.md").write_text("| arm | success |\n")
         return {"complete": seeds is None}
@@ -132,9 +134,37 @@ def test_the_registry_drives_the_experiment_command(tmp_path, monkeypatch, capsy
     )
     assert main(["experiment", "probe-test", "--workers", "1"]) == 0
     assert calls[-1][1:] == ("outputs/experiments/probes", "results/probe-test", 1, False, None)
+    assert backends == [Backend(), Backend()]  # the local pool unless --backend says otherwise
     capsys.readouterr()
     assert main(["experiment", "list"]) == 0
     listed = capsys.readouterr().out
     assert "probe-test" in listed and "mvbench" in listed and "pretrain" in listed
     assert main(["experiment", "no-such"]) == 2
     assert "unknown 'no-such'; choose from chaos" in capsys.readouterr().err
+
+
+def test_every_command_that_runs_workers_takes_the_backend_options(tmp_path, capsys):
+    from fourdvla.cli.args import backend
+    from fourdvla.cli.parser import BACKEND_CHOICES
+
+    assert BACKEND_CHOICES == BACKENDS
+    parser = build_parser()
+    for argv in (
+        ["sim", "record"],
+        ["data", "libero-render", "demos", "--out", "store"],
+        ["data", "droid", "raw", "--out", "shards"],
+        ["eval", "libero", "ckpt", "--out", "eval"],
+        ["experiment", "chaos"],
+    ):
+        assert backend(parser.parse_args(argv)) == Backend()  # the local pool by default
+    ray = ["--backend", "ray", "--address", "auto", "--worker-cpus", "2", "--retries", "1"]
+    args = parser.parse_args(
+        ["eval", "mvbench", "ckpt", "--out", "eval", *ray, "--model-gpus", "1"]
+    )
+    assert backend(args) == Backend("ray", "auto", cpus=2.0, retries=1, model_gpus=1.0)
+    assert backend(parser.parse_args(["sim", "record", *ray])).model_gpus is None
+    # A cluster address the local pool would ignore is refused before anything runs.
+    out = tmp_path / "shards"
+    assert main(["data", "droid", str(tmp_path), "--out", str(out), "--address", "auto"]) == 2
+    assert "address and model_gpus: only with the ray backend" in capsys.readouterr().err
+    assert not out.exists()

@@ -24,14 +24,14 @@ ALLOWED = {
     "data": {"durable", "geometry", "jobs", "model", "normalize", "observation", "sampling", "sim"},
     "synthetic_droid": {"data", "geometry", "sim"},
     "train": {"data", "durable", "hardware", "model"},
-    "eval": {"client", "hardware", "jobs", "model", "policy", "sim"},
+    "eval": {"client", "durable", "hardware", "jobs", "model", "policy", "serve", "sim"},
     "serve": {"calibration", "data", "geometry", "hardware", "observation", "policy"},
     "client": {"serve"},
-    "experiments": {"data", "durable", "eval", "hardware", "model", "sim", "train"},
+    "experiments": {"data", "durable", "eval", "hardware", "jobs", "model", "sim", "train"},
     "demo": {"data", "experiments", "train"},
     "calib": {"calibration", "data", "geometry", "sim"},
 }
-EXTRAS = ("sim", "train", "serve", "droid", "rlds", "h5py", "LIBERO", "robosuite", "extra")
+EXTRAS = ("sim", "train", "serve", "droid", "rlds", "ray", "h5py", "LIBERO", "robosuite", "extra")
 
 
 def modules():

@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fourdvla {name}: error: {exc}", file=sys.stderr)
         return 2
     except ImportError as exc:  # an optional dependency: say which extra brings it
-        extra = EXTRAS.get(args.command, "all")
+        extra = "ray" if exc.name == "ray" else EXTRAS.get(args.command, "all")
         print(
             f"fourdvla {name}: error: {exc}; install the {extra!r} extra "
             f"(pip install -e '.[{extra}]')",

@@ -1,9 +1,11 @@
-"""Reading argument values: index lists, comma-separated names, MV-Bench rig views."""
+"""Reading argument values: index lists, comma-separated names, MV-Bench rig views, the
+backend."""
 
 from __future__ import annotations
 
 import argparse
 
+from fourdvla.jobs import Backend
 from fourdvla.sim.cameras import TEST_AZIMUTHS, TRAIN_AZIMUTHS
 from fourdvla.sim.env import RENDER_MODES
 
@@ -56,3 +58,14 @@ def recording(args: argparse.Namespace) -> dict:
         "width": args.width,
         "keep_failed": args.keep_failed,
     }
+
+
+def backend(args: argparse.Namespace) -> Backend:
+    """``--backend`` and its options: where the ``--workers`` run."""
+    return Backend(
+        args.backend,
+        args.address,
+        cpus=args.worker_cpus,
+        retries=args.retries,
+        model_gpus=getattr(args, "model_gpus", None),
+    )

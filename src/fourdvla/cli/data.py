@@ -7,7 +7,7 @@ import argparse
 import json
 from pathlib import Path
 
-from fourdvla.cli.args import names, recording
+from fourdvla.cli.args import backend, names, recording
 from fourdvla.data import lerobot_v3, rlds
 from fourdvla.data.droid import DroidConversion, convert_droid
 from fourdvla.data.libero import convert
@@ -69,7 +69,9 @@ def libero_render_command(args: argparse.Namespace) -> int:
         paths += sorted(p.glob("*.hdf5")) if p.is_dir() else [p]
     if not paths:
         raise ValueError("files: no LIBERO demo files given")
-    report = convert(paths, args.out, workers=args.workers, **recording(args))
+    report = convert(
+        paths, args.out, workers=args.workers, backend=backend(args), **recording(args)
+    )
     print(
         f"written {report['written']} episodes, {report['present']} already present, "
         f"dropped {report['dropped']} demos; removed {report['noops_removed']} no-op steps"
@@ -106,6 +108,7 @@ def droid_command(args: argparse.Namespace) -> int:
         workers=args.workers,
         episodes_per_shard=args.episodes_per_shard,
         limit=args.limit,
+        backend=backend(args),
     )
     print(
         f"written {report['written']} episodes, {report['present']} already present, "

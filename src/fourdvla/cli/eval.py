@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections import Counter
 
-from fourdvla.cli.args import parse_indices, render_flags, rig_azimuths
+from fourdvla.cli.args import backend, parse_indices, render_flags, rig_azimuths
 from fourdvla.eval import EvalSettings, evaluate_libero, evaluate_mvbench
 from fourdvla.eval.report import azimuth_table, overall_summary, task_table
 from fourdvla.model.hub import resolve_checkpoint
@@ -62,6 +62,7 @@ def _evaluate(args: argparse.Namespace) -> dict:
         "seeds": parse_indices(args.seeds),
         "workers": args.workers,
         "tasks": parse_indices(args.tasks) if args.tasks else None,
+        "backend": backend(args),
     }
     if args.benchmark == "libero":
         if args.views:

@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from fourdvla.cli.args import backend
 from fourdvla.demo import DemoSettings, run_demo
 from fourdvla.experiments import registry
 from fourdvla.experiments.common import LABELS
+from fourdvla.jobs import session
 
 
 def demo_command(args: argparse.Namespace) -> int:
@@ -54,9 +56,17 @@ def experiment_command(args: argparse.Namespace) -> int:
     else:
         out = args.out or experiment.out(args.quick)
         seeds = tuple(int(s) for s in args.seeds.split(",")) if args.seeds else None
-        summary = experiment.run(
-            protocol, out, results, workers=args.workers, ablate=args.ablate, seeds=seeds
-        )
+        where = backend(args)
+        with session(where):  # one Ray connection for every recording and evaluation
+            summary = experiment.run(
+                protocol,
+                out,
+                results,
+                workers=args.workers,
+                ablate=args.ablate,
+                seeds=seeds,
+                backend=where,
+            )
     table = Path(results) / "table.md"
     if table.exists():
         print(table.read_text(), end="")
@@ -67,16 +77,19 @@ def experiment_command(args: argparse.Namespace) -> int:
 def queue_command(args: argparse.Namespace) -> int:
     """Every experiment the driver runs, in its order, one seed at a time (a run cut off
     leaves whole seeds); finished runs are skipped."""
-    for experiment in registry.queued():
-        protocol = experiment.protocol()
-        for seed in protocol.seeds:
-            summary = experiment.run(
-                protocol,
-                experiment.out(),
-                experiment.results(),
-                workers=args.workers,
-                ablate=experiment.ablate,
-                seeds=(seed,),
-            )
-        print(f"{experiment.name}: {'complete' if summary['complete'] else 'incomplete'}")
+    where = backend(args)
+    with session(where):
+        for experiment in registry.queued():
+            protocol = experiment.protocol()
+            for seed in protocol.seeds:
+                summary = experiment.run(
+                    protocol,
+                    experiment.out(),
+                    experiment.results(),
+                    workers=args.workers,
+                    ablate=experiment.ablate,
+                    seeds=(seed,),
+                    backend=where,
+                )
+            print(f"{experiment.name}: {'complete' if summary['complete'] else 'incomplete'}")
     return 0

@@ -78,6 +78,49 @@ def add_sim(commands) -> None:
     )
     rec.add_argument("--out", default="outputs/episodes", help="episode store to write into")
     _render_option(rec)
+    _backend_options(rec)
+
+
+# fourdvla.jobs.BACKENDS, spelled out as RENDER_CHOICES are (a test checks the two agree).
+BACKEND_CHOICES = ("local", "ray")
+
+
+def _backend_options(command, evaluation: bool = False) -> None:
+    """Where the ``--workers`` run: processes here, or Ray actors (``fourdvla.jobs.Backend``)."""
+    command.add_argument(
+        "--backend",
+        choices=BACKEND_CHOICES,
+        default="local",
+        help="where the --workers run: processes on this machine, or Ray actors on a cluster "
+        "(the ray extra; docs/cluster.md) (default: %(default)s)",
+    )
+    command.add_argument(
+        "--address",
+        default="",
+        help="with --backend ray: the cluster, auto (the one this node belongs to), host:6379 or "
+        "ray://host:10001 (default: a local Ray started for the run)",
+    )
+    command.add_argument(
+        "--worker-cpus",
+        type=float,
+        default=1.0,
+        help="with --backend ray: CPUs each worker asks for (default: %(default)s)",
+    )
+    command.add_argument(
+        "--retries",
+        type=int,
+        default=2,
+        help="with --backend ray: times a job runs again after its worker died "
+        "(default: %(default)s)",
+    )
+    if evaluation:
+        command.add_argument(
+            "--model-gpus",
+            type=float,
+            help="with --backend ray: serve the model from one actor asking for this many GPUs "
+            "(the batched server), the simulators acting through it from CPU workers "
+            "(default: each worker loads the model)",
+        )
 
 
 # fourdvla.sim.env.RENDER_MODES' names, spelled out: importing the simulator package here would
@@ -122,6 +165,7 @@ def add_data(commands) -> None:
     render.add_argument(
         "--keep-failed", action="store_true", help="keep demos whose replay fails the task"
     )
+    _backend_options(render)
     _add_droid(data_commands)
     _add_rgb_only(data_commands)
     ver = _command(
@@ -155,6 +199,7 @@ def _add_droid(data_commands) -> None:
         help="convert failed demonstrations too (the paper pretrains on successes only)",
     )
     _add_preprocessing(droid)
+    _backend_options(droid)
 
 
 def _add_rgb_only(data_commands) -> None:
@@ -247,6 +292,7 @@ def add_eval(commands) -> None:
         help="exit 0 even when episodes crashed (raised instead of acting); by default a crash "
         "is a defect and the command exits 1",
     )
+    _backend_options(ev, evaluation=True)
 
 
 def add_experiments(commands) -> None:
@@ -296,6 +342,7 @@ def add_experiments(commands) -> None:
     exp.add_argument(
         "--report", action="store_true", help="summarise the finished runs only; run nothing"
     )
+    _backend_options(exp, evaluation=True)
 
 
 def add_calib(commands) -> None:

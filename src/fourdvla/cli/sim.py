@@ -7,7 +7,7 @@ import json
 from collections import Counter
 from pathlib import Path
 
-from fourdvla.cli.args import parse_indices, recording, render_flags
+from fourdvla.cli.args import backend, parse_indices, recording, render_flags
 from fourdvla.data.libero import RecordJob, record_all
 from fourdvla.data.store import EpisodeStore
 from fourdvla.sim.rig import rig_report
@@ -64,7 +64,7 @@ def record_jobs(args: argparse.Namespace) -> list[RecordJob]:
 
 def record_command(args: argparse.Namespace) -> int:
     """Record scripted-expert (or replayed) episodes with calibrated RGB-D."""
-    results = record_all(record_jobs(args), workers=args.workers)
+    results = record_all(record_jobs(args), workers=args.workers, backend=backend(args))
     print(record_summary(results))
     errors = [r for r in results if r["status"] == "failed"]
     for r in errors:

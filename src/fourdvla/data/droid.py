@@ -49,6 +49,7 @@ from fourdvla.data.shards import plan_shards, run_sharded
 from fourdvla.data.stereo import StereoMatcher, stereo_depth
 from fourdvla.data.trajectory import Preprocessing, Selection, Trajectory, select
 from fourdvla.geometry import resize_rgbd, rigidity_error
+from fourdvla.jobs import LOCAL, Backend
 
 CAMERAS = ("exterior_1", "exterior_2", "wrist")  # store names of ext1, ext2, wrist
 METADATA_SERIAL_KEYS = {
@@ -428,9 +429,11 @@ def convert_droid(
     episodes_per_shard: int = 64,
     limit: int | None = None,
     progress: bool = True,
+    backend: Backend = LOCAL,
 ) -> dict:
     """Convert the raw episodes under ``root`` into a sharded dataset at ``out``
-    (``fourdvla.data.shards``). Returns the conversion report."""
+    (``fourdvla.data.shards``) over ``workers`` of ``backend``. Returns the conversion
+    report."""
     from dataclasses import asdict
 
     if calibration is not None:
@@ -445,10 +448,13 @@ def convert_droid(
         "episodes_per_shard": episodes_per_shard,
         "conversion": asdict(config),
     }
-    # SGBM runs on every core by itself; several workers share the cores instead of fighting.
+    # SGBM runs on every core by itself; several workers share the cores instead of fighting,
+    # and a Ray worker uses the CPUs it asked for.
     threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else None
+    if backend.kind == "ray":
+        threads = max(1, int(backend.cpus))
     converter = DroidConverter(
         str(root), config, str(calibration) if calibration else None, opencv_threads=threads
     )
     plans = plan_shards(sources, episodes_per_shard)
-    return run_sharded(plans, out, converter, settings, workers=workers, progress=progress)
+    return run_sharded(plans, out, converter, settings, workers, progress, backend)

@@ -4,7 +4,7 @@ actions), or re-rendered from LIBERO's demo files, through one episode builder.
 Recorded episodes are named ``<suite>_task<kk>_init<ss>``; re-rendered demos
 ``<file stem>_demo_<i>``. Every episode keeps the simulator states and the compiled scene
 (``model_xml``) as extras, so any frame can be rendered again exactly. Writes are atomic and a
-re-run skips the episodes already in the store; both run over worker processes
+re-run skips the episodes already in the store; both run over worker processes or Ray actors
 (``fourdvla.jobs``), each keeping one simulator while the task and cameras stay the same.
 
 LIBERO's demo files (robomimic layout) hold, per demo ``data/demo_<i>``: ``actions`` (T, 7) in
@@ -32,7 +32,7 @@ import numpy as np
 
 from fourdvla.data.episode import Episode, EpisodeReader
 from fourdvla.data.store import EpisodeStore
-from fourdvla.jobs import Resources, row, run
+from fourdvla.jobs import LOCAL, Backend, Resources, row, run
 from fourdvla.sim.cameras import DEFAULT_CAMERAS, LIBERO_TABLETOP_RIG, RandomViews
 from fourdvla.sim.env import CONTROL_HZ, LiberoEnv, find_task, render_mode, rig_env
 from fourdvla.sim.rig import scene_rig
@@ -210,11 +210,18 @@ def recorded_otherwise(store: EpisodeStore, job: RecordJob) -> str:
     return ", ".join(differ)
 
 
-def record_all(jobs: Sequence[RecordJob], workers: int = 1, progress: bool = True) -> list[dict]:
-    """Record many episodes over ``workers`` processes (0: this one) with a progress bar.
-    Returns the rows in job order (``record``'s, or ``failed`` with the reason)."""
+def record_all(
+    jobs: Sequence[RecordJob],
+    workers: int = 1,
+    progress: bool = True,
+    backend: Backend = LOCAL,
+) -> list[dict]:
+    """Record many episodes over ``workers`` of ``backend`` (local: processes, 0 this one) with
+    a progress bar. Returns the rows in job order (``record``'s, or ``failed`` with the
+    reason)."""
     jobs = list(jobs)
-    for root in {job.out for job in jobs}:  # create each store once, before the workers race
+    stores = sorted({job.out for job in jobs})
+    for root in stores:  # create each store once, before the workers race
         EpisodeStore(root, create=True)
 
     def successes(rows):
@@ -229,6 +236,8 @@ def record_all(jobs: Sequence[RecordJob], workers: int = 1, progress: bool = Tru
         progress=progress,
         desc="episodes",
         postfix=successes,
+        backend=backend,
+        shared=stores,
     )
 
 
@@ -377,8 +386,10 @@ def convert(
     workers: int = 1,
     keep_failed: bool = False,
     progress: bool = True,
+    backend: Backend = LOCAL,
 ) -> dict:
-    """Convert LIBERO demo files into the episode store. Returns the report: per-demo rows,
+    """Convert LIBERO demo files into the episode store over ``workers`` of ``backend`` (the
+    demo files, too, on a filesystem every node sees). Returns the report: per-demo rows,
     counts of written / already present / dropped demos (skipped or failed; ``failed`` counts
     those apart), the drop reasons, no-ops removed."""
     EpisodeStore(store_root, create=True)
@@ -402,6 +413,8 @@ def convert(
         progress=progress,
         desc="demos",
         initial=len(refused),
+        backend=backend,
+        shared=[store_root],
     )
     status = Counter(r["status"] for r in rows)
     dropped = [r for r in rows if r["status"] in ("skipped", "failed")]

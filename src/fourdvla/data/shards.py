@@ -11,10 +11,12 @@ out/
                        and SHA-256, and the sources it skipped with their reasons
 ```
 
-Conversion runs ``workers`` processes, each taking whole shards. Episodes are written atomically
-by the store and a shard is complete once its ``shard.json`` exists, so an interrupted conversion
-re-run with the same settings skips complete shards and, inside a partial one, the episodes
-already written. ``verify`` recomputes the checksums.
+Conversion runs ``workers`` processes (or Ray actors on many nodes, ``fourdvla.jobs.Backend``),
+each taking whole shards. Episodes are written atomically by the store and a shard is complete
+once its ``shard.json`` exists (renamed into place, synced), so an interrupted conversion, or one
+whose node vanished, re-run with the same settings skips complete shards and, inside a partial
+one, the episodes already written. Only this process writes the manifest and the report.
+``verify`` recomputes the checksums.
 
 ``ShardStream`` feeds training: rank r of a job of R processes reads shards r, r + R, ... only,
 its DataLoader workers split that rank's episodes, and every rank yields the same number of
@@ -25,7 +27,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -38,7 +39,8 @@ import torch
 
 from fourdvla.data.dataset import EpisodeDataset
 from fourdvla.data.store import EpisodeStore
-from fourdvla.jobs import error_reason, row, run
+from fourdvla.durable import write_atomic
+from fourdvla.jobs import LOCAL, Backend, error_reason, row, run
 from fourdvla.normalize import ActionNormalizer, ActionStatistics
 
 MANIFEST = "manifest.json"
@@ -48,10 +50,9 @@ FORMAT = "fourdvla.shards/1"
 
 
 def _write_json(path: Path, data) -> None:
-    """Atomic: write a temporary file and rename it into place."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)
+    """Atomic and durable (``fourdvla.durable``): a crash, a kill or a lost node leaves the old
+    file or the new one."""
+    write_atomic(path, json.dumps(data, indent=2, default=str))
 
 
 def sha256(path: str | Path) -> str:
@@ -127,9 +128,10 @@ def run_sharded(
     settings: dict,
     workers: int = 1,
     progress: bool = True,
+    backend: Backend = LOCAL,
 ) -> dict:
-    """Convert every shard with ``workers`` processes (one: in this process); write the
-    manifest and the report.
+    """Convert every shard with ``workers`` of ``backend`` (local processes, one: in this
+    process; Ray actors, 0: as many as the cluster's CPUs); write the manifest and the report.
 
     ``convert`` must pickle (a module-level class instance) and have ``name(source) -> str``.
     ``settings`` (JSON) is kept in the manifest; a re-run into the same folder must pass the same.
@@ -144,17 +146,21 @@ def run_sharded(
             raise ValueError(f"{out}: converted with other settings ({old}); use a new folder")
     _write_json(previous, {"format": FORMAT, "settings": settings, "shards": [], "complete": False})
     rows = []
+    # One local worker: no process to start, nothing to pickle.
+    workers = workers if backend.kind != "local" or workers > 1 else 0
     try:
         run(
             partial(_convert_shard, out=str(out), convert=convert),
             plans,
-            workers=0 if workers <= 1 else workers,  # one: no process to start, nothing to pickle
+            workers=workers,
             describe=lambda plan: {"shard": plan.name},
             progress=progress,
             desc="episodes",
             total=sum(len(p.sources) for p in plans),
             postfix=lambda rows: {"skipped": sum(r["status"] == "skipped" for r in rows)},
             on_row=rows.append,
+            backend=backend,
+            shared=[out],
         )
     finally:  # interrupted too: the manifest lists the shards completed so far
         report = write_manifest(out, plans, settings, rows)

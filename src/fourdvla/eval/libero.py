@@ -2,18 +2,22 @@
 
 The protocol: for each task, init state and seed, a reset (hard, by default, as the common
 protocol does), 10 wait steps, then the policy until success or the suite's step limit
-(``fourdvla.eval.rollout``). Episodes run in parallel worker processes and resume
-(``fourdvla.eval.runner``); the results go to ``eval_info.json`` (``fourdvla.eval.report``).
+(``fourdvla.eval.rollout``). Episodes run in parallel worker processes, or Ray actors, and
+resume (``fourdvla.eval.runner``); with ``Backend.model_gpus`` one Ray actor on a GPU node serves
+the model to simulator workers on CPU nodes (``fourdvla.eval.cluster``). The results go to
+``eval_info.json`` (``fourdvla.eval.report``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+from fourdvla.durable import write_atomic
 from fourdvla.eval.remote import ServedModel, served_model
 from fourdvla.eval.report import (
     azimuth_table,
@@ -25,6 +29,7 @@ from fourdvla.eval.report import (
 )
 from fourdvla.eval.rollout import EvalJob
 from fourdvla.eval.runner import EvalSettings, run_jobs
+from fourdvla.jobs import LOCAL, Backend
 from fourdvla.model import FourDVLAConfig
 from fourdvla.model.hub import resolve_checkpoint
 from fourdvla.policy import check_execute
@@ -42,16 +47,17 @@ def evaluate_libero(
     seeds: Sequence[int] = (0, 1, 2),
     workers: int = 1,
     progress: bool = True,
+    backend: Backend = LOCAL,
 ) -> dict:
     """Evaluate ``settings.checkpoint`` (or the model of ``settings.server``) on LIBERO (every
-    task of ``suite`` unless ``tasks``) into ``settings.out``; writes eval_info.json and
-    returns it."""
+    task of ``suite`` unless ``tasks``) into ``settings.out``, over ``workers`` of
+    ``backend``; writes eval_info.json and returns it."""
     settings = _local(settings)
     config = _model_config(settings)
     tasks = list(range(len(suite_tasks(suite)))) if tasks is None else list(tasks)
     camera_map = tuple((v, v) for v in config.views)
     jobs = [EvalJob(suite, t, i, s, camera_map) for s in seeds for t in tasks for i in init_states]
-    return _run(jobs, settings, config, workers, progress)
+    return _run(jobs, settings, config, workers, progress, backend)
 
 
 def evaluate_mvbench(
@@ -62,6 +68,7 @@ def evaluate_mvbench(
     seeds: Sequence[int] = (0,),
     workers: int = 1,
     progress: bool = True,
+    backend: Backend = LOCAL,
 ) -> dict:
     """MV-Bench: libero_spatial seen from the rig (every view unless ``azimuths``). The model's
     primary view is fed the rig view ``mv_<azimuth>`` (other views, e.g. the wrist, stay as
@@ -82,13 +89,13 @@ def evaluate_mvbench(
             for i in init_states
         ]
     extra = {**settings.extra, "benchmark": "MV-Bench", "azimuths": azimuths}
-    info = _run(jobs, replace(settings, extra=extra), config, workers, progress)
+    info = _run(jobs, replace(settings, extra=extra), config, workers, progress, backend)
     overall = info["overall"]
     overall["in_view_pc_success"] = mean_success(view_success(info, TRAIN_AZIMUTHS))
     overall["cross_view_pc_success"] = mean_success(view_success(info, tuple(TEST_AZIMUTHS)))
     out = Path(settings.out)
-    (out / INFO_FILE).write_text(json.dumps(info, indent=2))
-    (out / "mvbench_table.txt").write_text(azimuth_table(info) + "\n")
+    write_atomic(out / INFO_FILE, json.dumps(info, indent=2))
+    write_atomic(out / "mvbench_table.txt", azimuth_table(info) + "\n")
     polar_plot(info, out / "mvbench_polar.png")
     return info
 
@@ -105,7 +112,7 @@ def _local(settings: EvalSettings) -> EvalSettings:
 def _model_config(settings: EvalSettings) -> FourDVLAConfig | ServedModel:
     """The evaluated model's views and chunk: the checkpoint's config, or the server's word."""
     if settings.server:
-        return served_model(settings.server)
+        return served_model(settings.server, settings.api_key or None)
     path = Path(settings.checkpoint)
     missing = [f for f in ("config.json", "model.safetensors") if not (path / f).exists()]
     if missing:
@@ -113,16 +120,28 @@ def _model_config(settings: EvalSettings) -> FourDVLAConfig | ServedModel:
     return FourDVLAConfig.load(path / "config.json")
 
 
-def _run(jobs, settings: EvalSettings, config, workers: int, progress: bool):
+def _run(jobs, settings: EvalSettings, config, workers: int, progress: bool, backend: Backend):
     """Run the jobs and write eval_info.json; an ``execute`` the model cannot do is refused
     before any worker starts."""
     check_execute(settings.execute, config.chunk)
-    tick = time.perf_counter()
-    records, worker_errors = run_jobs(jobs, settings, workers, progress)
-    finished = {r["key"] for r in records}
-    missing = [job.key for job in jobs if job.key not in finished]
-    info = summarise(
-        records, protocol(settings, jobs), time.perf_counter() - tick, missing, worker_errors
-    )
-    (Path(settings.out) / INFO_FILE).write_text(json.dumps(info, indent=2))
+    with _placed(settings, backend, workers) as settings:
+        tick = time.perf_counter()
+        records, worker_errors = run_jobs(jobs, settings, workers, progress, backend)
+        finished = {r["key"] for r in records}
+        missing = [job.key for job in jobs if job.key not in finished]
+        elapsed = time.perf_counter() - tick
+        info = summarise(records, protocol(settings, jobs), elapsed, missing, worker_errors)
+    write_atomic(Path(settings.out) / INFO_FILE, json.dumps(info, indent=2))
     return info
+
+
+def _placed(settings: EvalSettings, backend: Backend, workers: int):
+    """A context giving the settings with the model where ``backend`` puts it: served from a
+    Ray actor on a GPU node (``model_gpus``), or loaded by every worker (as they are)."""
+    if backend.model_gpus is None:
+        return contextlib.nullcontext(settings)
+    if settings.server:
+        raise ValueError(f"model_gpus: the model is served at {settings.server} already")
+    from fourdvla.eval.cluster import served_on_ray  # the ray extra
+
+    return served_on_ray(settings, backend, workers)

@@ -34,10 +34,10 @@ class ServedModel:
 
 
 @functools.cache  # one look per process: the report and the settings both ask
-def served_model(uri: str) -> ServedModel:
+def served_model(uri: str, api_key: str | None = None) -> ServedModel:
     """The model behind the server at ``uri``, from its metadata; ValueError for a server this
-    evaluation cannot use."""
-    with PolicyClient(uri, port=None, retries=3, timeout=60) as client:
+    evaluation cannot use. ``api_key``: the server's (default $FOURDVLA_API_KEY)."""
+    with PolicyClient(uri, port=None, api_key=api_key, retries=3, timeout=60) as client:
         meta = client.metadata
     if meta.get("server") != "fourdvla" or meta.get("adapter", "native") != "native":
         raise ValueError(
@@ -59,9 +59,11 @@ def served_model(uri: str) -> ServedModel:
 class RemotePolicy:
     """``FourDVLAPolicy``'s ``reset`` and ``act`` with the model in a server."""
 
-    def __init__(self, uri: str, execute: int = 1, timeout: float | None = 120.0):
-        self.client = PolicyClient(uri, port=None, timeout=timeout)
-        served = served_model(uri)
+    def __init__(
+        self, uri: str, execute: int = 1, timeout: float | None = 120.0, api_key: str | None = None
+    ):
+        self.client = PolicyClient(uri, port=None, api_key=api_key, timeout=timeout)
+        served = served_model(uri, api_key)
         self.execute = check_execute(execute, served.chunk)
         self.needs_every_frame = served.needs_every_frame
         self._queue: deque[np.ndarray] = deque()

@@ -3,11 +3,13 @@ limit, under the common protocol (reset, 10 wait steps, then the policy)."""
 
 from __future__ import annotations
 
+import os
 import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
+from fourdvla.durable import replace_file
 from fourdvla.jobs import error_reason
 from fourdvla.sim.env import CONTROL_HZ
 
@@ -78,12 +80,23 @@ def run_episode(env, policy, job: EvalJob, max_steps: int = 0, video_path: Path 
             break
     record = job.record(success, steps, episode_s=time.perf_counter() - tick)
     if video_path is not None and frames:
-        import imageio.v2 as imageio  # the sim extra
-
-        video_path.parent.mkdir(parents=True, exist_ok=True)
-        imageio.mimwrite(video_path, frames, fps=CONTROL_HZ, macro_block_size=1)
+        write_video(video_path, frames)
         record["video_path"] = str(video_path)
     return record
+
+
+def write_video(path: Path, frames) -> None:
+    """An mp4 written beside ``path`` and renamed onto it (``fourdvla.durable``): a worker that
+    dies, on any node, leaves no half video under the name."""
+    import imageio.v2 as imageio  # the sim extra
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")  # the suffix: mp4
+    try:
+        imageio.mimwrite(tmp, frames, fps=CONTROL_HZ, macro_block_size=1)
+        replace_file(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def crashed_record(job: EvalJob, exc: Exception) -> dict:

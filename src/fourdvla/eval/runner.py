@@ -24,9 +24,10 @@ from pathlib import Path
 
 import torch
 
+from fourdvla.durable import write_atomic
 from fourdvla.eval.remote import RemotePolicy, served_model
 from fourdvla.eval.rollout import EvalJob, crashed_record, run_episode
-from fourdvla.jobs import Resources, row, run
+from fourdvla.jobs import LOCAL, Backend, Resources, row, run
 from fourdvla.model import FourDVLA
 from fourdvla.policy import FourDVLAPolicy
 from fourdvla.sim.env import rig_env
@@ -53,6 +54,7 @@ class EvalSettings:
         extra: facts added to the report's protocol.
         server: a policy server's ws:// URI that runs the model instead of ``checkpoint``
             (``fourdvla.eval.remote``; the server names its checkpoint in the report).
+        api_key: the server's API key ("": $FOURDVLA_API_KEY, where the workers run).
     """
 
     checkpoint: str
@@ -68,6 +70,7 @@ class EvalSettings:
     device: str = "cpu"
     extra: dict = field(default_factory=dict)
     server: str = ""
+    api_key: str = field(default="", repr=False)
 
     def __post_init__(self):  # paths as strings: they go into JSON reports
         object.__setattr__(self, "checkpoint", str(self.checkpoint))
@@ -93,7 +96,7 @@ def _file_hash(path: str, size: int, mtime_ns: int) -> str:
 def model_identity(settings: EvalSettings) -> dict:
     """What is evaluated: the checkpoint and its weights' sha256 (a server's, as it says)."""
     if settings.server:
-        served = served_model(settings.server)
+        served = served_model(settings.server, settings.api_key or None)
         return {"checkpoint": served.checkpoint, "checkpoint_sha256": served.checkpoint_sha256}
     return {
         "checkpoint": settings.checkpoint,
@@ -143,14 +146,14 @@ def _check_settings(out: Path, fingerprint: dict, has_episodes: bool) -> None:
                 f"out: {out} holds episodes run with other settings: {', '.join(differ)}; "
                 "use another --out"
             )
-    partial_file = path.with_suffix(".partial")
-    partial_file.write_text(json.dumps(fingerprint, indent=2))
-    os.replace(partial_file, path)  # atomic: a crash never leaves a half-written fingerprint
+    write_atomic(path, json.dumps(fingerprint, indent=2))  # never half a fingerprint
 
 
 def _load_policy(settings: EvalSettings) -> FourDVLAPolicy | RemotePolicy:
     if settings.server:
-        return RemotePolicy(settings.server, execute=settings.execute)
+        return RemotePolicy(
+            settings.server, execute=settings.execute, api_key=settings.api_key or None
+        )
     torch.set_num_threads(1)  # the workers share the cores
     model = FourDVLA.from_pretrained(settings.checkpoint, device=settings.device)
     return FourDVLAPolicy(model, execute=settings.execute)
@@ -208,11 +211,16 @@ def _stored_records(path: Path) -> dict[str, dict]:
 
 
 def run_jobs(
-    jobs: Sequence[EvalJob], settings: EvalSettings, workers: int = 1, progress: bool = True
+    jobs: Sequence[EvalJob],
+    settings: EvalSettings,
+    workers: int = 1,
+    progress: bool = True,
+    backend: Backend = LOCAL,
 ) -> tuple[list[dict], list[str]]:
-    """Run what ``episodes.jsonl`` does not have yet. Returns the records of the episodes done
-    (in job order) and why the others did not run (each reason with its count); the jobs
-    without a record are run again on resume."""
+    """Run what ``episodes.jsonl`` does not have yet, on ``backend``'s workers. Returns the
+    records of the episodes done (in job order) and why the others did not run (each reason
+    with its count); the jobs without a record are run again on resume. Only this process
+    writes ``episodes.jsonl``: the workers' records come back to it, from any node."""
     out = Path(settings.out)
     out.mkdir(parents=True, exist_ok=True)
     done_file = out / EPISODES_FILE
@@ -248,6 +256,8 @@ def run_jobs(
                 "success": f"{sum(r['success'] for r in done.values())}/{len(done)}"
             },
             on_row=store,
+            backend=backend,
+            shared=[settings.out],
         )
     not_run = Counter(r["reason"] for r in rows if r["status"] == "failed")
     errors = [f"{reason} ({n} episodes did not run)" for reason, n in not_run.items()]

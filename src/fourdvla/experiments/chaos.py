@@ -41,6 +41,7 @@ from fourdvla.experiments.results import (
     seed_test,
     tests_table,
 )
+from fourdvla.jobs import LOCAL, Backend
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,7 @@ def run_chaos(
     progress: bool = True,
     ablate: bool = False,
     seeds: tuple[int, ...] | None = None,
+    backend: Backend = LOCAL,
 ) -> dict:
     """Run every (arm, level, seed) not yet in ``results`` (recordings, runs and evaluations go
     under ``out``; ``workers`` simulator processes), of ``seeds`` only if given; then summarise
@@ -105,8 +107,9 @@ def run_chaos(
                 runs.append(Run(name, recipe, pool, facts, folder_name, folder_name, **ablation))
     evaluation = protocol.evaluation
     rewrite = partial(summarise, protocol, folder)
+    recording = protocol.recording
     run_all(
-        runs, folder, protocol.recording, evaluation, Path(out), workers, progress, ablate, rewrite
+        runs, folder, recording, evaluation, Path(out), workers, progress, ablate, rewrite, backend
     )
     return summarise(protocol, folder)
 

@@ -25,6 +25,7 @@ from fourdvla.durable import write_atomic
 from fourdvla.eval import EvalSettings, evaluate_libero, evaluate_mvbench
 from fourdvla.eval.runner import checkpoint_hash
 from fourdvla.experiments.results import ADDED, ResultsFolder, protocol_id
+from fourdvla.jobs import LOCAL, Backend
 from fourdvla.model import FourDVLA
 from fourdvla.sim.cameras import TRAIN_AZIMUTHS, view_name
 from fourdvla.train import Recipe, get_recipe, train
@@ -216,16 +217,18 @@ def run_all(
     progress: bool,
     ablate: bool = False,
     on_result: Callable[[], object] = lambda: None,
+    backend: Backend = LOCAL,
 ) -> None:
     """Record (once), train and evaluate every run whose results file is not there yet; with
     ``ablate``, also test each run's ablated model (``Run.ablate``), where it has one.
     ``on_result`` runs after each results file is written (the summary is rewritten, so a
     part-run reads too). A run with a crashed episode raises ``CrashedEpisodes`` and writes no
-    results file."""
+    results file. Recording and evaluation run over ``workers`` of ``backend`` (wrap the call
+    in ``fourdvla.jobs.session`` to share one Ray connection); training runs here."""
     todo = [r for r in runs if folder.load(r.name) is None]
     store = store_of(out, recording)
     if todo:
-        record(recording, store, workers, progress)
+        record(recording, store, workers, progress, backend)
     for run in todo:
         run_dir = out / "runs" / run.train_dir
         train_s = train_run(run.recipe, store, run_dir, progress)
@@ -237,6 +240,7 @@ def run_all(
             evaluation,
             workers,
             progress,
+            backend,
         )
         facts = {**run.facts, "train_s": train_s, **training_facts(run_dir)}
         folder.save(run.name, facts | counts, episodes)
@@ -255,6 +259,7 @@ def run_all(
             evaluation,
             workers,
             progress,
+            backend,
         )
         facts = {
             **run.facts,
@@ -307,10 +312,13 @@ def store_of(out: Path, recording) -> Path:
     return store
 
 
-def record(recording: Recording, store: Path, workers: int, progress: bool) -> None:
-    """Record the trajectories the store lacks; with none lacking, no simulator worker starts
-    (every resumed experiment, and the demo, which times this stage, call it again). Episodes
-    already there that were recorded otherwise (another render mode or size) are refused."""
+def record(
+    recording: Recording, store: Path, workers: int, progress: bool, backend: Backend = LOCAL
+) -> None:
+    """Record the trajectories the store lacks (over ``workers`` of ``backend``); with none
+    lacking, no simulator worker starts (every resumed experiment, and the demo, which times
+    this stage, call it again). Episodes already there that were recorded otherwise (another
+    render mode or size) are refused."""
     recorded = EpisodeStore(store) if (store / "store.json").exists() else ()
     for job in (job for job in recording.jobs(store) if job.name in recorded):
         differ = recorded_otherwise(recorded, job)
@@ -319,7 +327,7 @@ def record(recording: Recording, store: Path, workers: int, progress: bool) -> N
     jobs = [job for job in recording.jobs(store) if job.name not in recorded]
     if not jobs:
         return
-    rows = record_all(jobs, workers=workers, progress=progress)
+    rows = record_all(jobs, workers=workers, progress=progress, backend=backend)
     failed = [r for r in rows if r["status"] == "failed"]
     if failed:
         raise RuntimeError(f"recording failed: {failed[0]['name']}: {failed[0]['reason']}")
@@ -345,6 +353,7 @@ def evaluate_run(
     evaluation: Evaluation,
     workers: int,
     progress: bool,
+    backend: Backend = LOCAL,
 ) -> tuple[dict, list[dict]]:
     """Evaluate a checkpoint from ``azimuths`` (rig views; None: the model's own cameras on the
     recording's tasks). Returns its counts per view (``per_view``) or per task (``per_task``)
@@ -362,6 +371,7 @@ def evaluate_run(
         reflections=recording.reflections,
     )
     where = {"init_states": evaluation.init_states, "seeds": (0,), "workers": workers}
+    where["backend"] = backend
     if azimuths is None:
         info = evaluate_libero(settings, SUITE, recording.tasks, progress=progress, **where)
     else:

@@ -44,6 +44,7 @@ from fourdvla.experiments.results import (
     seed_test,
     tests_table,
 )
+from fourdvla.jobs import LOCAL, Backend
 from fourdvla.model import FourDVLA
 from fourdvla.train import get_recipe
 
@@ -230,6 +231,7 @@ def run_history(
     progress: bool = True,
     ablate: bool = False,
     seeds: tuple[int, ...] | None = None,
+    backend: Backend = LOCAL,
 ) -> dict:
     """Run every (arm, seed) not yet in ``results``, of ``seeds`` only if given; then summarise
     all of them."""
@@ -245,6 +247,7 @@ def run_history(
         progress,
         ablate,
         rewrite,
+        backend,
     )
     return summarise(protocol, folder)
 

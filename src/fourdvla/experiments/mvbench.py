@@ -39,6 +39,7 @@ from fourdvla.experiments.results import (
     subset,
     tests_table,
 )
+from fourdvla.jobs import LOCAL, Backend
 from fourdvla.sim.cameras import TEST_AZIMUTHS, view_name
 
 
@@ -74,6 +75,7 @@ def run_mvbench(
     progress: bool = True,
     ablate: bool = False,
     seeds: tuple[int, ...] | None = None,
+    backend: Backend = LOCAL,
 ) -> dict:
     """Run every (arm, seed) not yet in ``results``, of ``seeds`` only if given; then summarise
     all of them."""
@@ -81,8 +83,9 @@ def run_mvbench(
     runs = runs_of(protocol, seeds_to_run(protocol, seeds))
     evaluation = protocol.evaluation
     rewrite = partial(summarise, protocol, folder)
+    recording = protocol.recording
     run_all(
-        runs, folder, protocol.recording, evaluation, Path(out), workers, progress, ablate, rewrite
+        runs, folder, recording, evaluation, Path(out), workers, progress, ablate, rewrite, backend
     )
     return summarise(protocol, folder)
 

@@ -44,6 +44,7 @@ from fourdvla.experiments.common import (
 from fourdvla.experiments.pretrain_report import INITS, pilot_plot, report, summarise
 from fourdvla.experiments.registry import Experiment, register
 from fourdvla.experiments.results import ResultsFolder
+from fourdvla.jobs import LOCAL, Backend
 from fourdvla.sim.cameras import TEST_AZIMUTHS, RandomViews, view_name
 from fourdvla.train import get_recipe
 
@@ -219,30 +220,35 @@ def run_pretrain(
     progress: bool = True,
     ablate: bool = False,
     seeds: tuple[int, ...] | None = None,
+    backend: Backend = LOCAL,
 ) -> dict:
     """Run what ``results`` lacks: for each number of demonstrations, seed by seed, the two
     pretraining runs, then the four fine-tuned arms, each evaluated; then summarise. ``ablate``
-    is not used (the arms are the ablation)."""
+    is not used (the arms are the ablation). Recording and evaluation run over ``workers`` of
+    ``backend``."""
     out, folder = Path(out), ResultsFolder(results, protocol, "pretrain")
+    pool = (workers, progress, backend)
     for demos in protocol.demos:
         for seed in seeds_to_run(protocol, seeds):
             for arm in ARMS:
-                pretrain_run(protocol, folder, out, arm, seed, workers, progress)
+                pretrain_run(protocol, folder, out, arm, seed, *pool)
             for init in INITS:
                 for arm in ARMS:
-                    finetune_run(protocol, folder, out, init, arm, demos, seed, workers, progress)
+                    finetune_run(protocol, folder, out, init, arm, demos, seed, *pool)
                     summarise(protocol, folder)
     return summarise(protocol, folder)
 
 
-def pretrain_run(protocol, folder, out: Path, arm: str, seed: int, workers, progress) -> Path:
+def pretrain_run(
+    protocol, folder, out: Path, arm: str, seed: int, workers, progress, backend=LOCAL
+) -> Path:
     """Pretrain one model on the corpus (recorded once), unless its results are in; returns
     its run folder."""
     name = protocol.pretrain_name(arm, seed)
     run_dir = out / "runs" / name
     if folder.load(name) is None:
         store = store_of(out, protocol.corpus)
-        record(protocol.corpus, store, workers, progress)
+        record(protocol.corpus, store, workers, progress, backend)
         recipe = protocol.pretraining.recipe(protocol.corpus, arm, seed)
         train_s = train_run(recipe, store, run_dir, progress)
         facts = {"arm": arm, "seed": seed, "stage": "pretraining", "train_s": train_s}
@@ -250,7 +256,9 @@ def pretrain_run(protocol, folder, out: Path, arm: str, seed: int, workers, prog
     return run_dir
 
 
-def finetune_run(protocol, folder, out: Path, init, arm, demos, seed, workers, progress) -> None:
+def finetune_run(
+    protocol, folder, out: Path, init, arm, demos, seed, workers, progress, backend=LOCAL
+) -> None:
     """Fine-tune one arm on the target's first ``demos`` trajectories and evaluate it, unless
     its results are in."""
     name = protocol.run_name(init, arm, demos, seed)
@@ -258,10 +266,11 @@ def finetune_run(protocol, folder, out: Path, init, arm, demos, seed, workers, p
         return
     recording = protocol.recording(demos)
     store = store_of(out, recording)
-    record(recording, store, workers, progress)
+    record(recording, store, workers, progress, backend)
     source = ""
     if init == "pretrained":
-        source = str(pretrain_run(protocol, folder, out, arm, seed, workers, progress) / "model")
+        pretrained = pretrain_run(protocol, folder, out, arm, seed, workers, progress, backend)
+        source = str(pretrained / "model")
     recipe = protocol.finetune_recipe(arm, seed, source)
     run_dir = out / "runs" / name
     train_s = train_run(recipe, store, run_dir, progress)
@@ -273,6 +282,7 @@ def finetune_run(protocol, folder, out: Path, init, arm, demos, seed, workers, p
         protocol.evaluation,
         workers,
         progress,
+        backend,
     )
     facts = {"init": init, "arm": arm, "demos": demos, "seed": seed, "train_s": train_s}
     folder.save(name, facts | training_facts(run_dir) | counts, episodes)
@@ -311,6 +321,7 @@ def run_pilot(
     progress: bool = True,
     ablate: bool = False,
     seeds: tuple[int, ...] | None = None,
+    backend: Backend = LOCAL,
 ) -> dict:
     """Pretrain each pilot run (resumable); then ``report``. ``ablate`` and ``seeds`` are not
     used (one seed, no ablation)."""
@@ -320,7 +331,7 @@ def run_pilot(
         if folder.load(name) is not None:
             continue
         store = store_of(out, protocol.corpus)
-        record(protocol.corpus, store, workers, progress)
+        record(protocol.corpus, store, workers, progress, backend)
         pretraining = replace(protocol.pretraining, preset=preset)
         recipe = pretraining.recipe(protocol.corpus, arm, protocol.seed)
         run_dir = out / "pilot" / name

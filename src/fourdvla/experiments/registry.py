@@ -27,8 +27,9 @@ class Experiment:
         name: its command-line name (``fourdvla experiment <name>``), and its results folder's.
         summary: one line for ``--help`` and ``fourdvla experiment list``.
         protocol / quick: the registered protocol, and the smoke run's.
-        run: ``run(protocol, out, results, workers, progress, ablate, seeds) -> summary`` (a
-            dict with ``complete``), resuming what ``results`` lacks.
+        run: ``run(protocol, out, results, workers, progress, ablate, seeds, backend) ->
+            summary`` (a dict with ``complete``), resuming what ``results`` lacks; recording
+            and evaluation run over ``workers`` of ``backend`` (``fourdvla.jobs.Backend``).
         report: ``report(protocol, results) -> summary``, rewriting the summary, table and
             plots from the finished runs alone.
         recordings: the folder under ``outputs/experiments`` its recordings, runs and

@@ -18,6 +18,11 @@ yields several (one per episode of a shard), each made by ``row``:
 A job that raises does not stop the others. ``Resources`` keeps what a worker builds once and
 reuses while consecutive jobs ask for the same key (a simulator takes seconds to build, a model
 longer); after a job raises, they are closed and built again, since they may be broken.
+
+``Backend`` says where the workers are: spawned processes on this machine (the default), or Ray
+actors on a cluster (``fourdvla.jobs.ray_pool``, the ray extra), with the same rows; there a
+job whose worker died runs again (``Backend.retries``) and its rows carry ``retries``, the
+reasons its earlier workers died.
 """
 
 from __future__ import annotations
@@ -27,12 +32,60 @@ import multiprocessing as mp
 from collections.abc import Callable, Hashable, Iterable, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
+from pathlib import Path
 from typing import Any, TypeVar
 
 from tqdm import tqdm
 
 STATUSES = ("written", "present", "skipped", "failed")
+BACKENDS = ("local", "ray")
 T = TypeVar("T")
+
+
+@dataclass(frozen=True)
+class Backend:
+    """Where ``run`` runs its workers.
+
+    Attributes:
+        kind: "local" (processes spawned on this machine) or "ray" (Ray actors; the ray extra).
+        address: the Ray cluster: "" starts a local Ray for the run (or uses the one this
+            process is connected to, or $RAY_ADDRESS); "auto" joins the cluster this node
+            belongs to (``ray start``); or a head's ``host:6379`` or ``ray://host:10001``.
+        cpus: CPUs each Ray worker asks for (a simulator renders on one).
+        retries: how many times a job runs again after its Ray worker died (Ray restarts the
+            worker: a crash in the simulator's C code, a killed process, a lost node).
+        model_gpus: evaluations on Ray: when set, one actor asking for this many GPUs serves
+            the model (``fourdvla serve``'s batched server) and the simulator workers act
+            through it (``fourdvla.eval.cluster``); None: each worker loads the model itself.
+    """
+
+    kind: str = "local"
+    address: str = ""
+    cpus: float = 1.0
+    retries: int = 2
+    model_gpus: float | None = None
+
+    def __post_init__(self):
+        if self.kind not in BACKENDS:
+            raise ValueError(f"backend: {self.kind!r} is not one of {BACKENDS}")
+        if self.kind == "local" and (self.address or self.model_gpus is not None):
+            raise ValueError("address and model_gpus: only with the ray backend")
+        if self.cpus <= 0 or self.retries < 0 or (self.model_gpus or 0) < 0:
+            raise ValueError("cpus must be > 0, retries >= 0 and model_gpus >= 0")
+
+
+LOCAL = Backend()
+
+
+def session(backend: Backend = LOCAL):
+    """A context in which every ``run`` on ``backend`` shares one Ray connection: started (or
+    joined) on entry and left on exit, unless this process was connected already; nothing for
+    the local pool. Without it, each ``run`` on Ray connects for itself."""
+    if backend.kind == "local":
+        return contextlib.nullcontext()
+    from fourdvla.jobs.ray_pool import ray_session  # the ray extra
+
+    return ray_session(backend)
 
 
 def row(status: str, reason: str | None = None, **fields) -> dict:
@@ -118,18 +171,24 @@ def run(
     initial: int = 0,
     postfix: Callable[[list[dict]], dict] | None = None,
     on_row: Callable[[dict], None] | None = None,
+    backend: Backend = LOCAL,
+    shared: Sequence[str | Path] = (),
 ) -> list[dict]:
     """Run ``work(job, resources)`` for every job; return the rows in job order.
 
     Args:
         work: a module-level function (or a ``functools.partial`` of one) returning a row or
-            yielding rows; with ``workers > 0`` it and the jobs must pickle.
-        workers: processes to spawn (at most one per job); 0 runs the jobs in this process.
+            yielding rows; with ``workers > 0`` (or on Ray) it and the jobs must pickle.
+        workers: processes to spawn (at most one per job); 0 runs the jobs in this process, or
+            on Ray starts one worker per ``backend.cpus`` CPUs of the cluster.
         describe: job -> the fields of the ``failed`` row made for it.
         progress, desc, total, initial: the progress bar (``total``: rows expected, default one
             per job; ``initial``: rows done before this run).
         postfix: rows so far -> what the bar shows beside the count.
         on_row: called with each row as it arrives, in this process (to store it at once).
+        backend: where the workers run (``Backend``).
+        shared: folders the workers write into; each Ray worker checks that it sees them
+            (a node without the shared filesystem would write where nobody reads).
     """
     if workers < 0:
         raise ValueError(f"workers: must be >= 0, got {workers}")
@@ -148,10 +207,14 @@ def run(
                 bar.set_postfix(postfix(arrived), refresh=False)  # drawn by the update
             bar.update()
 
-        def fail(index: int, reason: str) -> None:
-            emit(index, row("failed", reason, **describe(jobs[index])))
+        def fail(index: int, reason: str, **fields) -> None:
+            emit(index, row("failed", reason, **describe(jobs[index]), **fields))
 
-        if workers == 0:
+        if backend.kind == "ray":
+            from fourdvla.jobs.ray_pool import run_on_ray  # the ray extra
+
+            run_on_ray(work, jobs, workers, backend, shared, emit, fail)
+        elif workers == 0:
             _run_here(work, jobs, emit, fail)
         else:
             _run_spawned(work, jobs, min(workers, len(jobs)), emit, fail)
