@@ -37,6 +37,8 @@ from fourdvla.jobs import Backend, Resources, _rows, error_reason
 
 # How long a worker looks for the token files: NFS caches a folder's listing for up to a minute.
 SHARED_WAIT_S = 60.0
+# How long the driver waits with no worker placed before it says so (once per such wait).
+WAITING_NOTE_S = 60.0
 
 
 @contextlib.contextmanager
@@ -75,6 +77,7 @@ class Worker:
         _check_shared(tokens)
         self.work, self.resources = work, Resources()
 
+    @ray.method(max_task_retries=-1)  # asked again across a restart, never failed by one
     def ready(self) -> bool:
         return True
 
@@ -136,6 +139,14 @@ def run_on_ray(work, jobs, workers: int, backend: Backend, shared, emit, fail) -
                 ray.kill(worker)
 
 
+def _note_waiting(workers: int) -> None:
+    free = ray.available_resources().get("CPU", 0)
+    tqdm.write(
+        f"waiting for the cluster to place {workers} workers ({free:g} CPUs free now)",
+        file=sys.stderr,
+    )
+
+
 def died(exc: RayActorError) -> str:
     return f"worker process died ({type(exc).__name__})"
 
@@ -143,27 +154,33 @@ def died(exc: RayActorError) -> str:
 class _Driver:
     """Hands out the jobs, one at a time to each live worker, in job order; a job whose worker
     died goes back to the front of the queue until it has died ``retries + 1`` times. A worker
-    that died gets jobs again once it answers (Ray restarts it), so no job waits on a worker
-    that cannot come back."""
+    gets jobs once it answers: one the cluster has not placed yet (no CPU free), or one that
+    died and is restarting, holds none, so no job waits on a worker that may never come."""
 
     def __init__(self, jobs, retries: int, emit, fail):
         self.jobs, self.retries, self.emit, self.fail = jobs, retries, emit, fail
         self.queue = deque(range(len(jobs)))
         self.deaths: dict[int, list[str]] = {}
-        self.pending: dict = {}  # reference -> (worker, job index, or None for a restart)
+        self.pending: dict = {}  # reference -> (worker, job index, or None for "ready")
         self.lost = ""  # why the last worker that could not start did not
 
     def drive(self, pool) -> None:
-        idle = list(pool)
+        for worker in pool:
+            self.pending[worker.ready.remote()] = (worker, None)
+        idle: list = []
         while self.queue or any(index is not None for _, index in self.pending.values()):
             while idle and self.queue:
                 worker, index = idle.pop(), self.queue.popleft()
                 self.pending[worker.run.remote(self.jobs[index])] = (worker, index)
             if not self.pending:  # no worker left that could start
                 break
-            [ref], _ = ray.wait(list(self.pending), num_returns=1)
-            worker, index = self.pending.pop(ref)
-            if self._answered(ref, worker, index):
+            ready, _ = ray.wait(list(self.pending), num_returns=1, timeout=WAITING_NOTE_S)
+            if not ready:
+                if not idle and all(index is None for _, index in self.pending.values()):
+                    _note_waiting(len(pool))
+                continue
+            worker, index = self.pending.pop(ready[0])
+            if self._answered(ready[0], worker, index):
                 idle.append(worker)
         why = f": {self.lost}" if self.lost else ""
         for index in self.queue:  # every worker died before these were handed out
@@ -179,9 +196,11 @@ class _Driver:
                 if index is not None:
                     self.queue.appendleft(index)
                 return False
-            if index is not None:
-                self._retry(index, died(exc))
-            self.pending[worker.ready.remote()] = (worker, None)  # back once restarted
+            if index is None:  # it died again before it could take a job: let it go
+                self.lost = died(exc)
+                return False
+            self._retry(index, died(exc))
+            self.pending[worker.ready.remote()] = (worker, None)  # back once Ray restarted it
             return False
         if index is not None:
             rows, reason = answer
@@ -199,4 +218,5 @@ class _Driver:
             self.fail(index, f"{reason} on each of {len(tries)} tries", retries=tries[:-1])
             return
         self.queue.appendleft(index)
-        tqdm.write(f"job {index}: {reason}; running it again ({len(tries)} of {self.retries})")
+        note = f"job {index}: {reason}; running it again ({len(tries)} of {self.retries})"
+        tqdm.write(note, file=sys.stderr)
