@@ -1,10 +1,7 @@
-"""benchmarks/frame_tracking.py: the counterfactual it rests on (3D points turned, nothing else)
-and its measurement on a saved run."""
+"""The frame-tracking probe: the counterfactual it rests on (3D points turned, nothing else)
+and its measurement on a saved run, whose dataset it rebuilds from the run's recipe."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,13 +12,9 @@ from test_data import make_episode
 from fourdvla.data.chaos import FrameChaos
 from fourdvla.data.dataset import EpisodeDataset
 from fourdvla.data.store import EpisodeStore
+from fourdvla.experiments.probes import frame_tracking
 from fourdvla.model import FourDVLA
-
-SCRIPT = Path(__file__).parents[1] / "benchmarks" / "frame_tracking.py"
-spec = importlib.util.spec_from_file_location("frame_tracking", SCRIPT)
-frame_tracking = importlib.util.module_from_spec(spec)
-sys.modules[spec.name] = frame_tracking  # dataclasses look their module up there
-spec.loader.exec_module(frame_tracking)
+from fourdvla.train import get_recipe
 
 SMALL = {"current_size": (56, 56), "history_size": (28, 28), "window": 4, "num_frames": 2}
 
@@ -98,12 +91,9 @@ def test_angles_wrap_and_the_slope_is_through_the_origin():
 def test_an_embedding_at_its_zero_start_is_not_steered_by_the_points_and_a_trained_one_is(
     store, tmp_path
 ):
-    recipe = {
-        "view_pool": ["agentview"],
-        "chaos_rotation_deg": 90.0,
-        "chaos_translation_m": 0.5,
-        "seed": 0,
-    }
+    recipe = get_recipe("demo-cpu").override(
+        ["view_pool=agentview", "chaos_rotation_deg=90", "chaos_translation_m=0.5", "seed=0"]
+    )
     results = {}
     for name, scale in (("fresh", 0.0), ("moved", 1.0)):
         torch.manual_seed(0)
@@ -113,7 +103,7 @@ def test_an_embedding_at_its_zero_start_is_not_steered_by_the_points_and_a_train
         with torch.no_grad():
             last.weight.normal_(0, scale)
         m.save_pretrained(tmp_path / name / "model")
-        (tmp_path / name / "recipe.json").write_text(json.dumps(recipe))
+        (tmp_path / name / "recipe.json").write_text(json.dumps(recipe.to_dict()))
         results[name] = frame_tracking.measure(tmp_path / name, store, 16, False, 4)
     fresh, moved = results["fresh"], results["moved"]
     assert fresh["samples"] == moved["samples"] == 8  # the smaller half of labels left out

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 from pathlib import Path
 
 from fourdvla.demo import DemoSettings, run_demo
 from fourdvla.experiments import registry
 from fourdvla.experiments.common import LABELS
+from fourdvla.experiments.probes import PROBES
 
 
 def demo_command(args: argparse.Namespace) -> int:
@@ -79,4 +81,12 @@ def queue_command(args: argparse.Namespace) -> int:
                 seeds=(seed,),
             )
         print(f"{experiment.name}: {'complete' if summary['complete'] else 'incomplete'}")
+    return 0
+
+
+def probe_command(args: argparse.Namespace) -> int:
+    """A probe of trained runs (``fourdvla.experiments.probes``), its options its own."""
+    if args.name not in PROBES:
+        raise ValueError(f"probe: unknown {args.name!r}; choose from {', '.join(PROBES)}")
+    importlib.import_module(f"fourdvla.experiments.probes.{args.name}").main(args.args)
     return 0

@@ -15,6 +15,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_train(commands)
     add_eval(commands)
     add_experiments(commands)
+    add_probe(commands)
     add_serve(commands)
     add_calib(commands)
     return parser
@@ -247,6 +248,20 @@ def add_eval(commands) -> None:
         help="exit 0 even when episodes crashed (raised instead of acting); by default a crash "
         "is a defect and the command exits 1",
     )
+
+
+def add_probe(commands) -> None:
+    probe = _command(
+        commands,
+        "probe",
+        "experiments:probe_command",
+        help="measure what a trained run's model reads (fourdvla.experiments.probes): "
+        "frame_tracking, absolute_clock, head_fit, embedding_scale, adaptive_keep, "
+        "history_frames; `fourdvla probe NAME --help` for its options",
+        add_help=False,
+    )
+    probe.add_argument("name", help="the probe")
+    probe.add_argument("args", nargs=argparse.REMAINDER, help="the probe's own options")
 
 
 def add_experiments(commands) -> None:

@@ -294,12 +294,16 @@ class CrashedEpisodes(RuntimeError):
     measurement of the model, so no results file is written."""
 
 
-def store_of(out: Path, recording) -> Path:
+def store_path(out: Path, recording) -> Path:
     """The episode store of ``recording`` under ``out``: named by the hash of what it records
     (tasks, init states, views, size, render mode), so recordings that differ in any of these
-    never share a store, and experiments that record the same share one. ``recording.json``
-    in it says what it holds."""
-    store = Path(out) / f"episodes-{protocol_id(recording)}"
+    never share a store, and experiments that record the same share one."""
+    return Path(out) / f"episodes-{protocol_id(recording)}"
+
+
+def store_of(out: Path, recording) -> Path:
+    """``store_path``, created with a ``recording.json`` that says what it holds."""
+    store = store_path(out, recording)
     description = store / "recording.json"
     if not description.exists():
         store.mkdir(parents=True, exist_ok=True)

@@ -6,7 +6,8 @@ Output folder::
 
     out/
       recipe.json            the recipe as run (after overrides)
-      machine.json           the machine (CPU, threads, commit) and the precision it ran in
+      machine.json           the machine (CPU, threads, commit), the precision and the data it
+                             ran on (the last start's)
       metrics.jsonl          one line per optimizer step: loss terms, learning rate, samples/s
       checkpoints/step_<n>/  model/ (a from_pretrained folder with the action statistics),
                              accelerate's state (model, optimizer, scheduler, RNG; sharded
@@ -459,7 +460,7 @@ def train(
         out.mkdir(parents=True, exist_ok=True)
         (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2))
         # What ran it: numerics differ across CPUs, and the precision may not be the recipe's.
-        facts = {**machine_facts(), "precision": accelerator.mixed_precision}
+        facts = {**machine_facts(), "precision": accelerator.mixed_precision, "data": str(data)}
         write_atomic(out / MACHINE_FILE, json.dumps(facts, indent=2) + "\n")
     accelerator.init_trackers(
         wandb_project,

@@ -8,8 +8,8 @@ timing from one episode to the next, a step code alone can tell the phase of the
 that reads the images does not. The script also reports the training trajectories' lengths
 per task (``episode_steps``), the spread of that timing.
 
-    python benchmarks/absolute_clock.py outputs/experiments/history/runs/absolute_seed0 \
-        --shifts=-20,20 --out benchmarks/results/absolute_clock_seed0.json
+    fourdvla probe absolute_clock outputs/experiments/history/runs/absolute_seed0 \
+        --shifts=-20,20 --out results/diagnostics/absolute_clock_seed0.json
 """
 
 from __future__ import annotations
@@ -21,8 +21,10 @@ from pathlib import Path
 import torch
 
 from fourdvla.data.store import EpisodeStore
-from fourdvla.experiments.common import evaluate_run, interval
+from fourdvla.experiments.common import evaluate_run
 from fourdvla.experiments.history import HistoryProtocol
+from fourdvla.experiments.probes import run_store
+from fourdvla.experiments.results import interval
 from fourdvla.model import FourDVLA
 
 
@@ -52,7 +54,7 @@ def episode_steps(store: EpisodeStore) -> dict[str, list[int]]:
     return {task: [min(n), max(n)] for task, n in sorted(steps.items())}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "run", type=Path, help="a trained absolute arm's run folder, <experiment out>/runs/<name>"
@@ -60,10 +62,11 @@ def main() -> None:
     parser.add_argument("--shifts", default="-20,20", help="clock shifts in steps, comma-separated")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", help="write the results as JSON here")
-    args = parser.parse_args()
+    parser.add_argument("--store", type=Path, help="the run's episode store (default: its own)")
+    args = parser.parse_args(argv)
     protocol = HistoryProtocol()
-    out = args.run.parent.parent  # the experiment's folder: episodes/, runs/, eval/
-    lengths = episode_steps(EpisodeStore(out / "episodes"))
+    out = args.run.parent.parent  # the experiment's folder: its stores, runs/, eval/
+    lengths = episode_steps(run_store(args.run, args.store))
     print(
         "training trajectories, steps by task: "
         + ", ".join(f"{task} {low}-{high}" for task, (low, high) in lengths.items())
@@ -71,7 +74,7 @@ def main() -> None:
     results = {}
     for shift in (int(s) for s in args.shifts.split(",")):
         checkpoint = shifted(args.run / "model", shift)
-        counts = evaluate_run(
+        counts, _ = evaluate_run(
             checkpoint,
             out / "eval" / f"{args.run.name}_clock{shift:+d}",
             None,
@@ -87,6 +90,7 @@ def main() -> None:
             f"({low:.0f}-{high:.0f}%)"
         )
     if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(
             json.dumps(
                 {"run": str(args.run), "episode_steps": lengths, "shifts": results}, indent=1

@@ -21,8 +21,8 @@ Samples are spread evenly over the data; those with the smaller half of label di
 ``--chaos-seed`` draws every pair a frame the model never trained in: the training-fit slope then
 says whether it reads a new frame, not whether it remembers its training ones.
 
-    python benchmarks/frame_tracking.py outputs/experiments/spatial/runs/{3d,rgb}_level3_seed0 \
-        --out benchmarks/results/frame_tracking_seed0.json
+    fourdvla probe frame_tracking outputs/experiments/spatial/runs/{3d,rgb}_level3_seed0 \
+        --out results/diagnostics/frame_tracking_seed0.json
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from scipy.spatial.transform import Rotation
 
 from fourdvla.data.chaos import FrameChaos
 from fourdvla.data.dataset import EpisodeDataset
+from fourdvla.experiments.probes import run_data, run_recipe
 from fourdvla.geometry import change_robot_frame
 from fourdvla.model import FourDVLA
 
@@ -128,14 +129,13 @@ def measure(
     model never trained in, on the same images: does it read a new frame?)."""
     model = FourDVLA.from_pretrained(run / "model", **({"spatial": False} if ablate else {}))
     model.eval()
-    recipe = json.loads((run / "recipe.json").read_text())
+    recipe = run_recipe(run)
     chaos = FrameChaos(
-        recipe.get("chaos_rotation_deg", 0.0),
-        recipe.get("chaos_translation_m", 0.0),
-        recipe["seed"] if chaos_seed is None else chaos_seed,
+        recipe.chaos_rotation_deg,
+        recipe.chaos_translation_m,
+        recipe.seed if chaos_seed is None else chaos_seed,
     )
-    pool = tuple(recipe["view_pool"])
-    data = EpisodeDataset(store, model.processor, view_pool=pool, chaos=chaos, augment=False)
+    data = run_data(run, model.processor, store, chaos)
     chunk = model.config.chunk
 
     # Labels: the chunk's summed translation in the robot's own frame and the pair's angle.
@@ -162,7 +162,7 @@ def measure(
         "spatial": model.spatial_embedding is not None,
         "chaos_rotation_deg": chaos.rotation_deg,
         "chaos_seed": chaos.seed,
-        "frames": "trained" if chaos.seed == recipe["seed"] else "held out",
+        "frames": "trained" if chaos.seed == recipe.seed else "held out",
         "samples": len(indices),
         "training_fit_slope": fit[0] if fit else None,
         "training_fit_slope_se": fit[1] if fit else None,
@@ -171,7 +171,7 @@ def measure(
 
     def predicted_angle(frames) -> np.ndarray:
         """The prediction's xy angle on the same samples with ``frames`` in place of the chaos."""
-        moved = EpisodeDataset(store, model.processor, view_pool=pool, chaos=frames, augment=False)
+        moved = run_data(run, model.processor, store, frames)
         return xy_angle(predict_displacements(model, moved, indices, batch))
 
     if model.spatial_embedding is not None:
@@ -206,10 +206,10 @@ def measure(
     return result
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="trained run folders")
-    parser.add_argument("--store", type=Path, default=Path("outputs/experiments/spatial/episodes"))
+    parser.add_argument("--store", type=Path, help="the runs' episode store (default: their own)")
     parser.add_argument("--samples", type=int, default=160, help="before the half left out")
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument(
@@ -219,7 +219,7 @@ def main() -> None:
         "--chaos-seed", type=int, help="frames drawn with this seed (default: the run's own)"
     )
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     rows = []
     for run in args.runs:
         rows.append(measure(run, args.store, args.samples, False, args.batch, args.chaos_seed))
@@ -244,8 +244,9 @@ def main() -> None:
             f"{own:>13} {donor:>12}"
         )
     if args.out:
-        config = {**vars(args), "runs": [str(r) for r in args.runs], "store": str(args.store)}
+        config = {**vars(args), "runs": [str(r) for r in args.runs], "store": str(args.store or "")}
         config["out"] = str(args.out)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"args": config, "results": rows}, indent=2) + "\n")
         print(f"wrote {args.out}")
 

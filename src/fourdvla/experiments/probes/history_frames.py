@@ -18,8 +18,8 @@ training, and the script records:
   holds a frame from before the pause, the one cue that tells "the grasp has just begun" from
   "the grasp is done, lift".
 
-    python benchmarks/history_frames.py --store outputs/experiments/history/episodes \
-        --out benchmarks/results/history_frames.json
+    fourdvla probe history_frames \
+        --out results/diagnostics/history_frames.json
 """
 
 from __future__ import annotations
@@ -34,6 +34,9 @@ from pathlib import Path
 import numpy as np
 
 from fourdvla.data.store import EpisodeStore
+from fourdvla.experiments.common import store_path
+from fourdvla.experiments.history import HistoryProtocol
+from fourdvla.experiments.registry import get
 from fourdvla.model.configuration import DataNeeds, FourDVLAConfig
 from fourdvla.sampling import cosine, history_offsets
 from fourdvla.sim.expert import CLOSE_STEPS
@@ -118,12 +121,13 @@ def measure(store: EpisodeStore, camera: str) -> dict:
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--store", default="outputs/experiments/history/episodes")
+    default = store_path(Path(get("history").out()), HistoryProtocol().recording)
+    parser.add_argument("--store", default=str(default), help="default: the history experiment's")
     parser.add_argument("--camera", default="agentview")
     parser.add_argument("--out", help="write the results as JSON here")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     results = measure(EpisodeStore(args.store), args.camera)
     header = f"{'arm':<9} {'n':>3} {'k':>2} {'reach':>6} {'moved cm':>9} {'redundant cm':>13} "
     print(header + f"{'max cos':>8} {'pause: history before it':>25}  middle offsets")
@@ -136,6 +140,7 @@ def main() -> None:
             f"  {middle}"
         )
     if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps({"store": args.store, "arms": results}, indent=1))
         print(f"wrote {args.out}")
 

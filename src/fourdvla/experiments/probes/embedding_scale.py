@@ -4,7 +4,7 @@ samples of the run's own training data (its view pool and chaos). The embedding'
 starts at zero, so this says how far training moved it; with ``--ablate`` results beside it, it
 helps read whether a model uses its 3D input.
 
-    python benchmarks/embedding_scale.py outputs/experiments/spatial/runs/3d_level0_seed0 ...
+    fourdvla probe embedding_scale outputs/experiments/spatial/runs/3d_level0_seed0 ...
 """
 
 from __future__ import annotations
@@ -16,8 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fourdvla.data.chaos import FrameChaos
-from fourdvla.data.dataset import EpisodeDataset
+from fourdvla.experiments.probes import run_data
 from fourdvla.model import FourDVLA
 
 
@@ -26,9 +25,7 @@ def scale(run: Path, store: Path, samples: int) -> dict:
     model = FourDVLA.from_pretrained(run / "model").eval()
     if model.spatial_embedding is None:
         raise ValueError(f"{run}: the model has no spatial embedding")
-    recipe = json.loads((run / "recipe.json").read_text())
-    chaos = FrameChaos(recipe["chaos_rotation_deg"], recipe["chaos_translation_m"], recipe["seed"])
-    data = EpisodeDataset(store, model.processor, view_pool=tuple(recipe["view_pool"]), chaos=chaos)
+    data = run_data(run, model.processor, store)
     ratios = []
     with torch.no_grad():
         for i in np.linspace(0, len(data) - 1, samples).astype(int):
@@ -41,13 +38,13 @@ def scale(run: Path, store: Path, samples: int) -> dict:
     return {"run": run.name, "mean": float(np.mean(ratios)), "min": min(ratios), "max": max(ratios)}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run folders of the 3d arm")
-    parser.add_argument("--store", type=Path, default=Path("outputs/experiments/spatial/episodes"))
+    parser.add_argument("--store", type=Path, help="the runs' episode store (default: their own)")
     parser.add_argument("--samples", type=int, default=20)
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     rows = [scale(run, args.store, args.samples) for run in args.runs]
     for r in rows:
         print(f"{r['run']}: ||E_S|| / ||E(I)|| = {r['mean']:.3f} ({r['min']:.3f}-{r['max']:.3f})")
@@ -58,7 +55,7 @@ def main() -> None:
                     "args": {
                         **vars(args),
                         "runs": [str(r) for r in args.runs],
-                        "store": str(args.store),
+                        "store": str(args.store or ""),
                         "out": str(args.out),
                     },
                     "results": rows,

@@ -4,8 +4,7 @@ pooled-feature cosine similarity of each history frame to the newest one, the nu
 frame threshold is compared with. A model whose history frames are all alike by that measure
 keeps only the newest one (offset 1), and reads almost no history.
 
-    python benchmarks/adaptive_keep.py outputs/experiments/history/runs/adaptive_seed0 \
-        --store outputs/experiments/history/episodes
+    fourdvla probe adaptive_keep outputs/experiments/history/runs/adaptive_seed0
 """
 
 from __future__ import annotations
@@ -19,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from fourdvla.data.dataset import EpisodeDataset
+from fourdvla.experiments.probes import run_data
 from fourdvla.model import FourDVLA
 from fourdvla.model.history import adaptive_keep, pool_grid
 
@@ -48,7 +47,7 @@ def measure(run: Path, store: Path, samples: int) -> dict:
     cfg = model.config
     if cfg.sampler != "adaptive":
         raise ValueError(f"{run}: sampler {cfg.sampler!r}, not 'adaptive'")
-    data = EpisodeDataset(store, model.processor)
+    data = run_data(run, model.processor, store)
     frames_kept, tokens_kept, similarity, offsets_kept = Counter(), [], [], Counter()
     with torch.no_grad():
         for i in np.linspace(0, len(data) - 1, samples).astype(int):
@@ -87,13 +86,13 @@ def measure(run: Path, store: Path, samples: int) -> dict:
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run folders of the adaptive arm")
-    parser.add_argument("--store", type=Path, default=Path("outputs/experiments/history/episodes"))
+    parser.add_argument("--store", type=Path, help="the runs' episode store (default: their own)")
     parser.add_argument("--samples", type=int, default=200)
     parser.add_argument("--out", type=Path, help="write the results as JSON here")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     rows = [measure(run, args.store, args.samples) for run in args.runs]
     for r in rows:
         s = r["similarity_to_newest"]

@@ -8,9 +8,9 @@ gripper decision (score > 0: closed) matches the label. ``--diffusion-steps`` sa
 diffusion head with another number of DDIM steps: a noise predictor that is right everywhere
 does no worse with more.
 
-    python benchmarks/head_fit.py \
+    fourdvla probe head_fit \
         outputs/experiments/history/runs/{mbs,autoregressive,diffusion}_seed0 \
-        --out benchmarks/results/head_fit_seed0.json
+        --out results/diagnostics/head_fit_seed0.json
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fourdvla.data.dataset import EpisodeDataset
+from fourdvla.experiments.probes import run_data
 from fourdvla.model import FourDVLA
 from fourdvla.model.configuration import FourDVLAConfig
 
@@ -35,7 +35,7 @@ def measure(run: Path, store: Path, samples: int, diffusion_steps: int | None = 
         changes["diffusion_inference_steps"] = diffusion_steps
     model = FourDVLA.from_pretrained(run / "model", **changes).eval()
     torch.manual_seed(0)  # the diffusion head samples from noise: the same draws every run
-    data = EpisodeDataset(store, model.processor)
+    data = run_data(run, model.processor, store)
     errors = {"translation": [], "rotation": [], "gripper_agrees": []}
     with torch.no_grad():
         for i in np.linspace(0, len(data) - 1, samples).astype(int):
@@ -55,16 +55,16 @@ def measure(run: Path, store: Path, samples: int, diffusion_steps: int | None = 
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", type=Path, nargs="+", help="trained run folders")
-    parser.add_argument("--store", type=Path, default=Path("outputs/experiments/history/episodes"))
+    parser.add_argument("--store", type=Path, help="the runs' episode store (default: their own)")
     parser.add_argument("--samples", type=int, default=64)
     parser.add_argument(
         "--diffusion-steps", type=int, help="DDIM steps for diffusion heads (default: their own)"
     )
     parser.add_argument("--out", help="write the results as JSON here")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     results = []
     print(f"{'run':<22} {'head':<15} {'translation MAE':>16} {'rotation MAE':>13} {'gripper':>8}")
     for run in args.runs:
@@ -75,7 +75,9 @@ def main() -> None:
             f"{r['gripper_agrees']:>8.0%}"
         )
     if args.out:
-        Path(args.out).write_text(json.dumps({"store": str(args.store), "runs": results}, indent=1))
+        Path(args.out).write_text(
+            json.dumps({"store": str(args.store or ""), "runs": results}, indent=1)
+        )
         print(f"wrote {args.out}")
 
 
