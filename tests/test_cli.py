@@ -80,7 +80,7 @@ def handlers(parser: argparse.ArgumentParser):
 
 def test_every_command_names_a_handler_that_exists():
     found = dict(handlers(build_parser()))
-    assert len(found) == 15
+    assert len(found) == 16
     for command, handler in found.items():
         module, _, function = handler.partition(":")
         run = getattr(importlib.import_module(f"fourdvla.cli.{module}"), function, None)

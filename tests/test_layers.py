@@ -27,7 +27,17 @@ ALLOWED = {
     "eval": {"client", "hardware", "jobs", "model", "policy", "sim"},
     "serve": {"calibration", "data", "geometry", "hardware", "observation", "policy"},
     "client": {"serve"},
-    "experiments": {"data", "durable", "eval", "hardware", "model", "sim", "train"},
+    "experiments": {
+        "data",
+        "durable",
+        "eval",
+        "geometry",
+        "hardware",
+        "model",
+        "sampling",
+        "sim",
+        "train",
+    },
     "demo": {"data", "experiments", "train"},
     "calib": {"calibration", "data", "geometry", "sim"},
 }

@@ -41,9 +41,6 @@ from pathlib import Path
 
 import torch
 
-from fourdvla.data.dataset import EpisodeDataset
-from fourdvla.data.shards import ShardStream, is_sharded
-from fourdvla.data.store import EpisodeStore
 from fourdvla.durable import fsync_dir, replace_dir, write_atomic
 from fourdvla.hardware import machine_facts
 from fourdvla.model import FourDVLA
@@ -56,6 +53,7 @@ from fourdvla.train.engine import (
     set_cpu_threads,
     sharded_units,
 )
+from fourdvla.train.loading import action_conventions, make_loader
 from fourdvla.train.recipes import Recipe, recipe_changes
 
 CHECKPOINTS = "checkpoints"
@@ -111,16 +109,6 @@ def parameter_groups(model: FourDVLA, weight_decay: float) -> list[dict]:
     ]
 
 
-def check_dataset(dataset: EpisodeDataset, model: FourDVLA) -> None:
-    """Fail before any work when the data cannot feed this model."""
-    if not dataset.episodes:
-        reasons = sorted({reason for _, reason in dataset.skipped}) or ["the store is empty"]
-        raise ValueError(
-            f"data: no usable episode for views {list(model.config.views)} in "
-            f"{dataset.store.root}: {'; '.join(reasons)}"
-        )
-
-
 def check_recipe(out: str | Path, recipe: Recipe, allow_changed: bool = False) -> None:
     """Refuse a run folder trained (or being trained) with another recipe: resuming it would mix
     two recipes in one model. ``allow_changed`` goes on with the new recipe, naming the changes."""
@@ -143,64 +131,6 @@ def latest_checkpoint(out: Path) -> Path | None:
         return None
     path = out / CHECKPOINTS / pointer.read_text().strip()
     return path if (path / STATE_FILE).exists() else None
-
-
-def _loader(recipe: Recipe, data, model: FourDVLA, accelerator, micro_batch: int):
-    """(dataset, loader, streaming) for an episode store or a sharded conversion."""
-    if is_sharded(data):
-        if recipe.view_pool or recipe.chaos() is not None:
-            raise ValueError("view_pool and chaos: read from an episode store, not shards")
-        # A sharded conversion (DROID): each process streams its own shards, so the loader is
-        # per process and is not handed to accelerate (which would read and split one stream).
-        dataset = ShardStream(
-            data,
-            model.processor,
-            normalization=recipe.normalization,
-            augment=recipe.augment,
-            rank=accelerator.process_index,
-            world_size=accelerator.num_processes,
-            seed=recipe.seed,
-            batch_size=micro_batch // accelerator.num_processes,
-        )
-        # The stream yields whole batches, so its length holds with any number of workers.
-        loader = torch.utils.data.DataLoader(
-            dataset, batch_size=None, num_workers=recipe.num_workers
-        )
-        return dataset, loader, True
-    dataset = EpisodeDataset(
-        EpisodeStore(data),
-        model.processor,
-        normalization=recipe.normalization,
-        augment=recipe.augment,
-        seed=recipe.seed,
-        view_pool=recipe.view_pool or None,
-        chaos=recipe.chaos(),
-    )
-    check_dataset(dataset, model)
-    loader = torch.utils.data.DataLoader(
-        dataset,
-        batch_size=micro_batch,
-        shuffle=True,
-        drop_last=True,
-        num_workers=recipe.num_workers,
-        collate_fn=dataset.collate,
-        # Not persistent: workers restart each epoch and so see the epoch's augmentation seed.
-    )
-    return dataset, loader, False
-
-
-def action_conventions(dataset) -> dict:
-    """What the model card states of the actions (``action_units``, ``action_rotation``): the
-    training episodes' own metadata, where every episode records the same value. A sharded
-    conversion's stream is not opened for it (the card then says they were not recorded)."""
-    if not isinstance(dataset, EpisodeDataset):
-        return {}
-    facts = {}
-    for key in ("action_units", "action_rotation"):
-        values = {dataset.metadata(name).get(key) for name in dataset.episodes}
-        if len(values) == 1 and None not in values:
-            facts[key] = values.pop()
-    return facts
 
 
 @dataclass
@@ -381,7 +311,7 @@ def _prepare(recipe: Recipe, data, out: Path, accelerator) -> _Run:
     micro_batch = recipe.batch_size // recipe.grad_accumulation
     model = build_model(recipe)
     configure_engine(recipe, model, accelerator, micro_batch)
-    dataset, loader, streaming = _loader(recipe, data, model, accelerator, micro_batch)
+    dataset, loader, streaming = make_loader(recipe, data, model, accelerator, micro_batch)
     model.processor.normalizer = dataset.normalizer  # travels with every checkpoint
     if len(loader) == 0:
         raise ValueError(f"data: {len(dataset)} samples are fewer than one batch of {micro_batch}")
