@@ -1,8 +1,14 @@
-"""Helpers shared by the model and policy tests."""
+"""Helpers the tests share: small models, samples and episodes, the training command line."""
 
+import os
+import sys
+
+import numpy as np
 import torch
 
+from fourdvla.data.episode import Episode
 from fourdvla.model import FourDVLA, Sample
+from fourdvla.synthetic import synthetic_episode
 
 SMALL = {"current_size": (112, 112), "history_size": (56, 56), "window": 6, "num_frames": 3}
 
@@ -37,3 +43,54 @@ def make_sample(model: FourDVLA, episode, t: int, offsets: list[int], actions=No
         timestep=t,
         actions=actions,
     )
+
+
+def make_episode(steps=10, size=(48, 64), seed=0, views=("agentview", "wrist")) -> Episode:
+    observations = synthetic_episode(steps=steps, size=size, views=views)
+    rng = np.random.default_rng(seed)
+    cameras = {
+        name: {
+            key: np.stack([o["cameras"][name][key] for o in observations])
+            for key in ("rgb", "depth", "K", "cam_to_base")
+        }
+        for name in views
+    }
+    cameras[views[0]]["depth"][:, 0, :5] = 0.0  # some missing depth
+    actions = rng.normal(0, 0.05, (steps, 7)).astype(np.float32)
+    actions[:, 6] = rng.integers(0, 2, steps)
+    return Episode(
+        instruction=observations[0]["instruction"],
+        actions=actions,
+        cameras=cameras,
+        timestamps=np.arange(steps) / 15.0,
+        proprio=np.stack([o["state"] for o in observations]),
+        metadata={"source": "synthetic", "robot": "none", "seed": seed},
+        extras={"note": np.bytes_("hello")},
+    )
+
+
+# A recipe's fields for a training run of seconds.
+FAST = [
+    "batch_size=8",
+    "num_workers=0",
+    "checkpoint_every=3",
+    "log_every=1",
+    "model.views=agentview",
+]
+
+
+def cli(*args, torchrun=False):
+    prefix = [sys.executable, "-m", "fourdvla.cli"]
+    if torchrun:
+        prefix = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "--master_port",
+            str(29600 + os.getpid() % 300),
+            "-m",
+            "fourdvla.cli",
+        ]
+    return [*prefix, *args]

@@ -4,8 +4,8 @@ coordinate-system chaos per (episode, camera) source."""
 import numpy as np
 import pytest
 import torch
+from helpers import make_episode
 from scipy.spatial.transform import Rotation
-from test_data import make_episode
 
 from fourdvla.data.chaos import FrameChaos
 from fourdvla.data.dataset import EpisodeDataset

@@ -8,9 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import FAST, make_episode
 from safetensors.torch import load_file
-from test_data import make_episode
-from test_train import FAST
 
 from fourdvla.data.store import EpisodeStore
 from fourdvla.model import FourDVLA

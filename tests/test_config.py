@@ -9,7 +9,7 @@ from dataclasses import fields
 import pytest
 import torch
 import yaml
-from test_data import make_episode
+from helpers import make_episode
 
 from fourdvla.cli import main
 from fourdvla.cli.train import parse_command

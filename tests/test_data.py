@@ -4,41 +4,16 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from helpers import small_model
+from helpers import make_episode, small_model
 
 from fourdvla.data.dataset import EpisodeDataset
-from fourdvla.data.episode import Episode, EpisodeError, EpisodeReader
+from fourdvla.data.episode import EpisodeError, EpisodeReader
 from fourdvla.data.store import EpisodeStore
 from fourdvla.geometry import backproject, crop_box, look_at
 from fourdvla.normalize import ActionNormalizer
 from fourdvla.observation import validate_observation
 from fourdvla.policy import FourDVLAPolicy
 from fourdvla.sampling import memory_bank_sample, thumbnail_phi, uniform_sample
-from fourdvla.synthetic import synthetic_episode
-
-
-def make_episode(steps=10, size=(48, 64), seed=0, views=("agentview", "wrist")) -> Episode:
-    observations = synthetic_episode(steps=steps, size=size, views=views)
-    rng = np.random.default_rng(seed)
-    cameras = {
-        name: {
-            key: np.stack([o["cameras"][name][key] for o in observations])
-            for key in ("rgb", "depth", "K", "cam_to_base")
-        }
-        for name in views
-    }
-    cameras[views[0]]["depth"][:, 0, :5] = 0.0  # some missing depth
-    actions = rng.normal(0, 0.05, (steps, 7)).astype(np.float32)
-    actions[:, 6] = rng.integers(0, 2, steps)
-    return Episode(
-        instruction=observations[0]["instruction"],
-        actions=actions,
-        cameras=cameras,
-        timestamps=np.arange(steps) / 15.0,
-        proprio=np.stack([o["state"] for o in observations]),
-        metadata={"source": "synthetic", "robot": "none", "seed": seed},
-        extras={"note": np.bytes_("hello")},
-    )
 
 
 @pytest.fixture

@@ -61,7 +61,7 @@ def recipe(**changes):
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
-    from test_data import make_episode
+    from helpers import make_episode
 
     from fourdvla.data.store import EpisodeStore
 

@@ -315,7 +315,7 @@ def test_two_processes_train_on_their_own_shards(release, tmp_path):
     import os
     import subprocess
 
-    from test_train import cli
+    from helpers import cli
 
     root, _ = release
     out = tmp_path / "shards"

@@ -200,7 +200,7 @@ def test_the_long_chaos_variant_changes_only_the_steps_and_trains_in_folders_of_
 
 
 def test_recording_starts_no_worker_when_the_store_has_every_trajectory(tmp_path):
-    from test_data import make_episode
+    from helpers import make_episode
 
     from fourdvla.data.store import EpisodeStore
     from fourdvla.experiments.common import Recording, record

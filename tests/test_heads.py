@@ -7,10 +7,9 @@ import math
 import numpy as np
 import pytest
 import torch
-from helpers import make_sample, small_model
+from helpers import make_episode, make_sample, small_model
 from hypothesis import given
 from hypothesis import strategies as st
-from test_data import make_episode
 
 from fourdvla.data.store import EpisodeStore
 from fourdvla.model import FourDVLA, FourDVLAConfig
@@ -326,3 +325,14 @@ def test_the_server_serves_an_autoregressive_model_that_reads_the_state(episode)
         client = WebsocketClientPolicy(host="127.0.0.1", port=running.config.port)
         served = client.infer(obs)["actions"]
     np.testing.assert_allclose(served, expected, atol=1e-6)
+
+
+def test_every_head_is_registered_under_the_name_the_config_accepts():
+    from fourdvla.model import configuration, heads
+
+    assert set(heads.HEADS) == set(configuration.HEADS)
+    for name, cls in heads.HEADS.items():
+        config = configuration.FourDVLAConfig.from_preset("tiny", head=name, chunk=2)
+        head = heads.build_action_head(config, 64, 300)
+        assert isinstance(head, cls) and isinstance(head, heads.ActionHead)
+        assert cls.describe(config)  # what the model card says of it

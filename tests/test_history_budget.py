@@ -4,8 +4,7 @@
 import numpy as np
 import pytest
 import torch
-from helpers import randomise_spatial_embedding, small_model
-from test_data import make_episode
+from helpers import make_episode, randomise_spatial_embedding, small_model
 
 from fourdvla.data.dataset import EpisodeDataset
 from fourdvla.data.store import EpisodeStore

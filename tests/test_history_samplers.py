@@ -4,8 +4,7 @@ Q-Former and Adaptive Pooling, next to MBS and uniform (``fourdvla.model.history
 import numpy as np
 import pytest
 import torch
-from helpers import make_sample, randomise_spatial_embedding, small_model
-from test_data import make_episode
+from helpers import make_episode, make_sample, randomise_spatial_embedding, small_model
 
 from fourdvla.data.dataset import EpisodeDataset
 from fourdvla.data.store import EpisodeStore

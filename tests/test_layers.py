@@ -24,7 +24,7 @@ ALLOWED = {
     "data": {"durable", "geometry", "jobs", "model", "normalize", "observation", "sampling", "sim"},
     "synthetic_droid": {"data", "geometry", "sim"},
     "train": {"data", "durable", "hardware", "model"},
-    "eval": {"client", "hardware", "jobs", "model", "policy", "sim"},
+    "eval": {"client", "durable", "hardware", "jobs", "model", "policy", "sim"},
     "serve": {"calibration", "data", "geometry", "hardware", "observation", "policy"},
     "client": {"serve"},
     "experiments": {
@@ -39,7 +39,7 @@ ALLOWED = {
         "train",
     },
     "demo": {"data", "experiments", "train"},
-    "calib": {"calibration", "data", "geometry", "sim"},
+    "calibration_check": {"calibration", "data", "geometry", "sim"},
 }
 EXTRAS = ("sim", "train", "serve", "droid", "rlds", "h5py", "LIBERO", "robosuite", "extra")
 

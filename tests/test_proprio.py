@@ -6,8 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from helpers import make_sample, small_model
-from test_data import make_episode
+from helpers import make_episode, make_sample, small_model
 
 from fourdvla.data.chaos import FrameChaos
 from fourdvla.data.dataset import EpisodeDataset

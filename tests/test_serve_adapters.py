@@ -337,7 +337,7 @@ def test_libero_calibration_for_the_harness_matches_the_simulator():
     state observables and the turned render. The wrist pose and K the adapter builds equal the
     simulator's own at every step of a moving, turning hand, and the image is the upright one."""
     pytest.importorskip("libero.libero", reason="needs the sim extra")
-    from fourdvla.calib import libero_cell
+    from fourdvla.calibration_check import libero_cell
     from fourdvla.sim.env import LiberoEnv
 
     views = ("agentview", "robot0_eye_in_hand")

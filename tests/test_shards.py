@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from test_data import make_episode
+from helpers import make_episode
 
 from fourdvla.data.shards import plan_shards, read_manifest, run_sharded, verify
 

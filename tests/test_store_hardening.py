@@ -10,7 +10,7 @@ import sys
 import h5py
 import numpy as np
 import pytest
-from test_data import make_episode
+from helpers import make_episode
 
 from fourdvla.data.droid import read_raw_episode
 from fourdvla.data.droid_recordings import DroidError, depth_array, stereo_frames

@@ -3,25 +3,16 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
+from helpers import FAST, cli, make_episode
 from safetensors.torch import load_file, save_file
-from test_data import make_episode
 
 from fourdvla.data.store import EpisodeStore
 from fourdvla.train import RECIPES, get_recipe, train
 from fourdvla.train.trainer import build_model
-
-FAST = [
-    "batch_size=8",
-    "num_workers=0",
-    "checkpoint_every=3",
-    "log_every=1",
-    "model.views=agentview",
-]
 
 
 @pytest.fixture(scope="module")
@@ -30,23 +21,6 @@ def store(tmp_path_factory):
     for i in range(4):
         store.write(f"ep{i}", make_episode(steps=12, seed=i, views=("agentview",)))
     return store
-
-
-def cli(*args, torchrun=False):
-    prefix = [sys.executable, "-m", "fourdvla.cli"]
-    if torchrun:
-        prefix = [
-            sys.executable,
-            "-m",
-            "torch.distributed.run",
-            "--nproc_per_node",
-            "2",
-            "--master_port",
-            str(29600 + os.getpid() % 300),
-            "-m",
-            "fourdvla.cli",
-        ]
-    return [*prefix, *args]
 
 
 def weights(run):

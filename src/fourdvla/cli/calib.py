@@ -6,8 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fourdvla.calib import check_calibration, libero_cell, open_episode
 from fourdvla.calibration import load_calibration, parse_calibration
+from fourdvla.calibration_check import check_calibration, libero_cell, open_episode
 
 
 def check_command(args: argparse.Namespace) -> int:

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shutil
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -38,6 +37,7 @@ import torch
 
 from fourdvla.data.dataset import EpisodeDataset
 from fourdvla.data.store import EpisodeStore
+from fourdvla.durable import write_atomic
 from fourdvla.jobs import error_reason, row, run
 from fourdvla.normalize import ActionNormalizer, ActionStatistics
 
@@ -48,10 +48,8 @@ FORMAT = "fourdvla.shards/1"
 
 
 def _write_json(path: Path, data) -> None:
-    """Atomic: write a temporary file and rename it into place."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)
+    """Atomic and durable (``durable.write_atomic``)."""
+    write_atomic(path, json.dumps(data, indent=2, default=str))
 
 
 def sha256(path: str | Path) -> str:

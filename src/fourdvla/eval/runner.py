@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from fourdvla.durable import write_atomic
 from fourdvla.eval.remote import RemotePolicy, served_model
 from fourdvla.eval.rollout import EvalJob, crashed_record, run_episode
 from fourdvla.jobs import Resources, row, run
@@ -143,9 +144,7 @@ def _check_settings(out: Path, fingerprint: dict, has_episodes: bool) -> None:
                 f"out: {out} holds episodes run with other settings: {', '.join(differ)}; "
                 "use another --out"
             )
-    partial_file = path.with_suffix(".partial")
-    partial_file.write_text(json.dumps(fingerprint, indent=2))
-    os.replace(partial_file, path)  # atomic: a crash never leaves a half-written fingerprint
+    write_atomic(path, json.dumps(fingerprint, indent=2))  # never a half-written fingerprint
 
 
 def _load_policy(settings: EvalSettings) -> FourDVLAPolicy | RemotePolicy:

@@ -18,6 +18,7 @@ from huggingface_hub import ModelCard, ModelCardData
 
 from fourdvla.geometry import ROTATION_FORMATS
 from fourdvla.model.configuration import BACKBONES, FourDVLAConfig
+from fourdvla.model.heads import HEADS
 from fourdvla.model.hub import is_repo_id
 from fourdvla.normalize import GRIPPER, ActionNormalizer
 
@@ -46,11 +47,6 @@ _TEMPORAL = {
     "sinusoidal": "fixed sin/cos codes of the offset, added to the frame's tokens",
     "absolute": "a learnable code per episode step, added to the frame's tokens",
     "none": "none",
-}
-_HEADS = {
-    "mlp": "Linear(D, {h}) - GELU - Linear({h}, 7 x chunk) on the action query's hidden state",
-    "autoregressive": "OpenVLA's 256 bins per dimension as tokens, greedy decoding",
-    "diffusion": "a conditional MLP denoiser, DDPM training, DDIM sampling",
 }
 
 
@@ -150,7 +146,7 @@ def _architecture(config: FourDVLAConfig, parameters: dict[str, int]) -> str:
         ("parameters", counts),
         ("spatial embedding E_S", spatial),
         ("temporal code E_T", _TEMPORAL[config.temporal]),
-        ("action head", f"`{config.head}`: " + _HEADS[config.head].format(h=config.head_hidden)),
+        ("action head", f"`{config.head}`: " + HEADS[config.head].describe(config)),
         (
             "proprioception",
             f"one token of the {config.proprio_dim}-value state" if config.proprio else "off",

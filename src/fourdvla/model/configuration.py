@@ -14,7 +14,8 @@ from pathlib import Path
 # compressors of the appendix's frame sampling ablations (docs/ablations.md).
 SAMPLERS = ("mbs", "uniform", "single", "grid", "qformer", "adaptive")
 TEMPORAL_ENCODINGS = ("concat", "additive", "sinusoidal", "absolute", "none")
-# The action heads of the appendix's ablation (docs/ablations.md; fourdvla.model.heads).
+# The action heads of the appendix's ablation (docs/ablations.md): the names of
+# fourdvla.model.heads.HEADS, spelled out so a config is checked without importing torch.
 HEADS = ("mlp", "autoregressive", "diffusion")
 
 # InternViT-300M-448px-V2_5, the vision tower of InternVL2.5 (1B/2B/4B) and InternVL3 (1B/2B).

@@ -33,6 +33,7 @@ beyond (droid_scale pretraining targets) are clipped to that range.
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -168,10 +169,47 @@ class ActionPrefix:
             )
 
 
-class MLPHead(nn.Sequential):
+class ActionHead(abc.ABC):
+    """What every head is (module docstring): built from a model's config, it gives the loss of a
+    training pass and the actions of an inference pass. A head is also an ``nn.Module``; this
+    mixin only states the interface, so a head can keep the layout of its weights (the MLP head
+    is an ``nn.Sequential``)."""
+
+    @classmethod
+    @abc.abstractmethod
+    def build(cls, config, text_dim: int, vocab_size: int) -> ActionHead:
+        """The head for ``config`` (a FourDVLAConfig) on a language model of width
+        ``text_dim`` whose tokenizer has ``vocab_size`` base tokens."""
+
+    @staticmethod
+    @abc.abstractmethod
+    def describe(config) -> str:
+        """One line for the model card."""
+
+    @abc.abstractmethod
+    def loss(self, prefix: ActionPrefix, targets: torch.Tensor):
+        """(the pass's prediction or None, the loss terms) for (B, chunk, 7) targets."""
+
+    @abc.abstractmethod
+    def predict(self, prefix: ActionPrefix) -> torch.Tensor:
+        """(B, chunk, 7) normalised actions, the gripper slot a score (> 0: closed)."""
+
+
+class MLPHead(nn.Sequential, ActionHead):
     """Linear(D, hidden) - GELU - Linear(hidden, chunk x 7) on the query's hidden state; the
     gripper value is a logit. (A Sequential, so checkpoints keep their ``action_head.0`` and
     ``action_head.2`` weights.)"""
+
+    @classmethod
+    def build(cls, config, text_dim: int, vocab_size: int) -> MLPHead:
+        return cls(
+            text_dim, config.head_hidden, config.chunk, config.lambda_d, config.direction_eps
+        )
+
+    @staticmethod
+    def describe(config) -> str:
+        h = config.head_hidden
+        return f"Linear(D, {h}) - GELU - Linear({h}, 7 x chunk) on the action query's hidden state"
 
     def __init__(self, text_dim: int, hidden: int, chunk: int, lambda_d: float, eps: float):
         super().__init__(
@@ -188,8 +226,16 @@ class MLPHead(nn.Sequential):
         return prediction, action_loss(prediction, targets, self.lambda_d, self.eps)
 
 
-class AutoregressiveHead(nn.Module):
+class AutoregressiveHead(nn.Module, ActionHead):
     """Actions as tokens, OpenVLA's way (module docstring): teacher forcing, greedy decoding."""
+
+    @classmethod
+    def build(cls, config, text_dim: int, vocab_size: int) -> AutoregressiveHead:
+        return cls(text_dim, config.chunk, vocab_size)
+
+    @staticmethod
+    def describe(config) -> str:
+        return "OpenVLA's 256 bins per dimension as tokens, greedy decoding"
 
     def __init__(self, text_dim: int, chunk: int, vocab_size: int):
         super().__init__()
@@ -233,9 +279,23 @@ def timestep_features(t: torch.Tensor, dim: int = TIME_FEATURES) -> torch.Tensor
     return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
 
-class DiffusionHead(nn.Module):
+class DiffusionHead(nn.Module, ActionHead):
     """A denoiser eps^(x_t, t, h): MLP(x_t, h) plus an MLP embedding of t after the first layer,
     where h is the query's hidden state; DDPM epsilon loss, DDIM sampling (module docstring)."""
+
+    @classmethod
+    def build(cls, config, text_dim: int, vocab_size: int) -> DiffusionHead:
+        return cls(
+            text_dim,
+            config.head_hidden,
+            config.chunk,
+            config.diffusion_steps,
+            config.diffusion_inference_steps,
+        )
+
+    @staticmethod
+    def describe(config) -> str:
+        return "a conditional MLP denoiser, DDPM training, DDIM sampling"
 
     def __init__(self, text_dim: int, hidden: int, chunk: int, steps: int, inference_steps: int):
         super().__init__()
@@ -274,19 +334,16 @@ class DiffusionHead(nn.Module):
         return x0.view(-1, self.chunk, ACTION_DIM).to(condition.dtype)
 
 
-def build_action_head(config, text_dim: int, vocab_size: int) -> nn.Module:
+# The heads by ``FourDVLAConfig.head`` name (the config checks names against its own torch-free
+# list, configuration.HEADS, which a test keeps equal to these keys).
+HEADS: dict[str, type[ActionHead]] = {
+    "mlp": MLPHead,
+    "autoregressive": AutoregressiveHead,
+    "diffusion": DiffusionHead,
+}
+
+
+def build_action_head(config, text_dim: int, vocab_size: int) -> ActionHead:
     """The head ``config.head`` names (a FourDVLAConfig), for a language model of width
     ``text_dim`` whose tokenizer has ``vocab_size`` base tokens."""
-    if config.head == "autoregressive":
-        return AutoregressiveHead(text_dim, config.chunk, vocab_size)
-    if config.head == "diffusion":
-        return DiffusionHead(
-            text_dim,
-            config.head_hidden,
-            config.chunk,
-            config.diffusion_steps,
-            config.diffusion_inference_steps,
-        )
-    return MLPHead(
-        text_dim, config.head_hidden, config.chunk, config.lambda_d, config.direction_eps
-    )
+    return HEADS[config.head].build(config, text_dim, vocab_size)
