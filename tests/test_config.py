@@ -184,10 +184,24 @@ def test_bad_values_are_clear_errors(tmp_path, capsys):
         ("name: demo-cpu\ninit_from: null\n", "init_from: no value"),
         ("max_steps: 3\n", "names no recipe"),
         ("- 1\n", "is not a mapping"),
+        # PyYAML's several lines (the text, a caret) as one: where and what.
+        (
+            "name: demo-cpu\n  max_steps: 3\n",
+            r"not valid YAML: mapping values are not "
+            r"allowed here \(line 2, column 12\)$",
+        ),
+        (
+            "name: [demo-cpu\n",
+            r"not valid YAML: expected ',' or ']', but got '<stream end>' "
+            r"\(line 2, column 1\)$",
+        ),
     ):
         (tmp_path / "bad.yaml").write_text(text)
-        with pytest.raises(ValueError, match=message):
+        with pytest.raises(ValueError, match=message) as error:
             load_recipe(tmp_path / "bad.yaml")
+        assert "\n" not in str(error.value)
+    with pytest.raises(ValueError, match=r"config: cannot read .*absent\.yaml \(No such file"):
+        load_recipe(tmp_path / "absent.yaml")
     (tmp_path / "other.yaml").write_text("name: droid-pretrain\n")
     with pytest.raises(ValueError, match="derives from recipe 'droid-pretrain', not 'demo-cpu'"):
         load_recipe(tmp_path / "other.yaml", "demo-cpu")

@@ -164,15 +164,20 @@ def test_a_repo_missing_from_the_offline_cache_is_a_clear_error(offline_cache, t
         with pytest.raises(FileNotFoundError) as error:
             load("org/absent")
         message = str(error.value)
-        assert "'org/absent' is not a local folder" in message
+        assert message.startswith("checkpoint: no such folder 'org/absent', and revision")
         assert f"not in the Hugging Face cache {offline_cache}" in message
         assert "HF_HUB_OFFLINE is set" in message
     assert not offline_cache.exists()  # nothing was downloaded into it
-    # A path that cannot be a repository id is a folder, and its errors are the folder's.
+    # A path that cannot be a repository id is a local path: no such folder, before the Hub.
+    for name in (tmp_path / "absent", f"{tmp_path}/org/absent", "./absent", "~/absent/model"):
+        with pytest.raises(FileNotFoundError, match=r"checkpoint: .*absent.*: no such folder$"):
+            FourDVLA.from_pretrained(name)
+    (tmp_path / "file").write_text("")
+    with pytest.raises(FileNotFoundError, match=r"file: is not a folder"):
+        FourDVLA.from_pretrained(tmp_path / "file")
+    # A folder that lacks a checkpoint's files: the folder's own error.
     with pytest.raises(ValueError, match=r"missing config\.json"):
-        FourDVLA.from_pretrained(tmp_path / "nothing")
-    with pytest.raises(ValueError, match=r"missing config\.json"):
-        FourDVLA.from_pretrained(f"{tmp_path}/org/absent")
+        FourDVLA.from_pretrained(tmp_path)
 
 
 def test_processor_and_policy_by_repo_id(offline_cache, tmp_path, episode):

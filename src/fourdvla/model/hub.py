@@ -1,12 +1,13 @@
 """Checkpoints by Hugging Face repository id: resolution through huggingface_hub's cache, and
 upload.
 
-A checkpoint name is a local folder when that folder exists (a local folder always wins);
+A checkpoint name is a local folder when that folder exists (a local folder always wins); a
+name that cannot be a repository id and is no folder is an error at once ("no such folder");
 otherwise, given as a string of the Hub's repository id form (``org/name``), it is resolved by
 ``huggingface_hub.snapshot_download``, which keeps its cache (``cache_dir``, default
 ``HF_HUB_CACHE``), reads only the cache with ``HF_HUB_OFFLINE=1``, and takes a ``revision``
 (branch, tag or commit hash) and a ``token`` for private repositories. A ``pathlib.Path`` is
-always a local folder, never a repository id.
+always a local path, never a repository id.
 """
 
 from __future__ import annotations
@@ -46,20 +47,25 @@ def resolve_checkpoint(
     cache_dir: str | Path | None = None,
     token: str | bool | None = None,
 ) -> Path:
-    """The local folder of checkpoint ``name``: the folder itself if it exists or ``name`` is not
-    a repository id (the caller reports what it lacks), else the cached snapshot of that Hub
-    repository at ``revision`` (default "main"), downloaded unless offline.
+    """The local folder of checkpoint ``name``: the folder itself if it exists (the caller reports
+    what it lacks), else the cached snapshot of the Hub repository ``name`` at ``revision``
+    (default "main"), downloaded unless offline.
 
-    Raises FileNotFoundError naming the cache when the repository is not cached and the Hub
-    cannot be used (``HF_HUB_OFFLINE=1`` or unreachable), or the Hub has no such repository or
-    revision.
+    Raises FileNotFoundError saying there is no such folder: at once when ``name`` cannot be a
+    repository id (a path such as ``./run/model`` or ``/data/ckpt``), and, naming the cache too,
+    when the repository is not cached and the Hub cannot be used (``HF_HUB_OFFLINE=1`` or
+    unreachable), or the Hub has no such repository or revision.
     """
     path = Path(name).expanduser()
-    local = path.is_dir() or not is_repo_id(name)
-    if local and revision is not None:
-        raise ValueError(f"revision: {revision!r} is for a Hub repository, {name} is a local path")
-    if local:
+    if path.is_dir():
+        if revision is not None:
+            raise ValueError(
+                f"revision: {revision!r} is for a Hub repository, {name} is a local path"
+            )
         return path
+    if not is_repo_id(name):
+        what = "is not a folder" if path.exists() else "no such folder"
+        raise FileNotFoundError(f"checkpoint: {path}: {what}")
     cache = Path(cache_dir or constants.HF_HUB_CACHE).expanduser()
     try:
         folder = snapshot_download(
@@ -74,14 +80,14 @@ def resolve_checkpoint(
             else f"the Hub could not be reached: {exc.__cause__ or exc}"
         )
         raise FileNotFoundError(
-            f"checkpoint: {name!r} is not a local folder, and revision {revision or 'main'!r} of "
+            f"checkpoint: no such folder {name!r}, and revision {revision or 'main'!r} of "
             f"the Hub repository {name!r} is not in the Hugging Face cache {cache} ({why}). "
             f"Download it once with network access (`hf download {name}`), point HF_HUB_CACHE "
             "at a cache that has it, or pass a local folder."
         ) from exc
     except (RepositoryNotFoundError, RevisionNotFoundError) as exc:
         raise FileNotFoundError(
-            f"checkpoint: {name!r} is not a local folder, and the Hub refused it as a repository "
+            f"checkpoint: no such folder {name!r}, and the Hub refused it as a repository "
             f"(revision {revision or 'main'!r}): {exc}"
         ) from exc
     return Path(folder)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import stat
 import tempfile
 from pathlib import Path
 
@@ -72,6 +73,10 @@ def save_pretrained(model, directory: str | Path, **card_facts) -> None:
     (directory / CONFIG_FILE).write_text(json.dumps(config, indent=2))
     state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
     save_file(state, directory / WEIGHTS_FILE, metadata={"format": "pt"})
+    # safetensors writes through a private temporary file, so the weights would be readable by
+    # their owner alone: they get the mode config.json was created with (the umask's), so whoever
+    # may read the folder may load it.
+    (directory / WEIGHTS_FILE).chmod(stat.S_IMODE((directory / CONFIG_FILE).stat().st_mode))
     model.processor.save_pretrained(directory)
     card = model_card(
         FourDVLAConfig.from_dict(config),

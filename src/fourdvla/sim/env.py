@@ -21,7 +21,9 @@ from __future__ import annotations
 import atexit
 import ctypes.util
 import gc
+import logging
 import os
+import warnings
 import weakref
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
@@ -83,12 +85,26 @@ def _close_open_envs() -> None:
     gc.collect()  # render contexts of simulations a hard reset replaced, still in cycles
 
 
+# robosuite's advice, on its first import in every process, to set up a private macro file: the
+# project sets nothing through macros, so the advice is noise in every evaluation worker's log.
+MACRO_ADVICE = ("No private macro file found", "It is recommended to use a private macro file")
+
+
+def _not_macro_advice(record: logging.LogRecord) -> bool:
+    message = record.getMessage()
+    return not (message.startswith(MACRO_ADVICE) or "setup_macros.py" in message)
+
+
 def _libero():
     """Import LIBERO (the ``sim`` extra) once the renderer is chosen, with a clear error when it
-    is missing."""
+    is missing, and without robosuite's macro-file advice."""
     renderer()
+    # robosuite's logger is created by its import: its filter goes on first, by the logger's name.
+    logging.getLogger("robosuite_logs").addFilter(_not_macro_advice)
     try:
-        import robosuite
+        with warnings.catch_warnings():  # the advice also calls the deprecated Logger.warn
+            warnings.filterwarnings("ignore", "The 'warn' method", DeprecationWarning)
+            import robosuite
         from libero.libero import benchmark, get_libero_path
         from libero.libero.envs import TASK_MAPPING, bddl_utils
     except ImportError as exc:  # pragma: no cover - depends on the installation

@@ -279,7 +279,12 @@ def load_recipe(path: str | Path, name: str = "") -> Recipe:
     the named recipe (``name`` here, else the file's ``name``), its ``model`` fields merged into
     the recipe's. A run's ``recipe.json`` gives back the recipe it ran."""
     path = Path(path)
-    values = yaml.safe_load(path.read_text())
+    try:
+        values = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise ValueError(f"config: cannot read {path} ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        raise ValueError(f"config: {path} is not valid YAML: {yaml_problem(exc)}") from None
     if not isinstance(values, dict):
         raise ValueError(f"config: {path} is not a mapping of recipe fields")
     named = values.pop("name", "")
@@ -291,6 +296,16 @@ def load_recipe(path: str | Path, name: str = "") -> Recipe:
         return parse_recipe(get_recipe(name or named), as_arguments(values))
     except ValueError as exc:
         raise ValueError(f"config {path}: {exc}") from None
+
+
+def yaml_problem(exc: yaml.YAMLError) -> str:
+    """PyYAML's error on one line: the problem and where (PyYAML prints several lines, with the
+    offending text and a caret under it)."""
+    mark = getattr(exc, "problem_mark", None)
+    problem = getattr(exc, "problem", None)
+    if problem and mark is not None:  # lines and columns from 1, as an editor shows them
+        return f"{problem} (line {mark.line + 1}, column {mark.column + 1})"
+    return " ".join(str(exc).split())
 
 
 class _Unset:
