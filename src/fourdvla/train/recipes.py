@@ -172,6 +172,9 @@ class Recipe:
     """DataLoader worker processes per training process."""
     checkpoint_every: int = 1000
     """Optimizer steps between checkpoints."""
+    keep_last: int = 0
+    """Checkpoints kept: once one is complete, all but the newest keep_last are deleted (as
+    transformers' save_total_limit; the final model/ is never touched); 0 keeps every one."""
     log_every: int = 10
     """Optimizer steps between tracker (TensorBoard / wandb) logs."""
     max_grad_norm: float = 1.0
@@ -195,7 +198,7 @@ class Recipe:
         for name in ("checkpoint_every", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: must be >= 1 optimizer step, got {getattr(self, name)}")
-        for name in ("max_steps", "num_workers", "weight_decay"):
+        for name in ("max_steps", "num_workers", "weight_decay", "keep_last"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if self.epochs <= 0 and self.max_steps == 0:
@@ -371,6 +374,9 @@ RECIPES = {
         batch_size=512,
         epochs=1.0,
         checkpoint_every=1000,
+        # A 4B checkpoint is about 52 GB (float32 weights twice, AdamW's moments): all ~20 of
+        # an epoch would be a terabyte. The newest to resume from, and the one before it.
+        keep_last=2,
     ),
     # Section 4.3: k = 5 sequential frames in a window of 20, current 448 x 448, history
     # 224 x 224, q01/q99 normalisation, cosine schedule from 4e-5, batch 128, 20 epochs,

@@ -12,7 +12,8 @@ Output folder::
                              accelerate's state (model, optimizer, scheduler, RNG; sharded
                              under FSDP, DeepSpeed's own files under DeepSpeed),
                              trainer_state.json
-      checkpoints/latest     the name of the newest complete checkpoint
+      checkpoints/latest     the name of the newest complete checkpoint (with the recipe's
+                             keep_last, only the newest keep_last checkpoints stay)
       model/                 the final model (from_pretrained folder)
       tensorboard/<project>/ TensorBoard logs (wandb as well, when asked)
 
@@ -47,6 +48,14 @@ from fourdvla.durable import fsync_dir, replace_dir, write_atomic
 from fourdvla.hardware import machine_facts
 from fourdvla.model import FourDVLA
 from fourdvla.model.hub import resolve_checkpoint
+from fourdvla.train.checkpoints import (
+    CHECKPOINTS,
+    LATEST,
+    STATE_FILE,
+    check_recipe,
+    latest_checkpoint,
+    prune_checkpoints,
+)
 from fourdvla.train.engine import (
     configure_engine,
     enable_gradient_checkpointing,
@@ -55,11 +64,8 @@ from fourdvla.train.engine import (
     set_cpu_threads,
     sharded_units,
 )
-from fourdvla.train.recipes import Recipe, recipe_changes
+from fourdvla.train.recipes import Recipe
 
-CHECKPOINTS = "checkpoints"
-LATEST = "latest"
-STATE_FILE = "trainer_state.json"
 MACHINE_FILE = "machine.json"  # the machine and precision of the run's last (re)start
 
 log = logging.getLogger(__name__)
@@ -118,30 +124,6 @@ def check_dataset(dataset: EpisodeDataset, model: FourDVLA) -> None:
             f"data: no usable episode for views {list(model.config.views)} in "
             f"{dataset.store.root}: {'; '.join(reasons)}"
         )
-
-
-def check_recipe(out: str | Path, recipe: Recipe, allow_changed: bool = False) -> None:
-    """Refuse a run folder trained (or being trained) with another recipe: resuming it would mix
-    two recipes in one model. ``allow_changed`` goes on with the new recipe, naming the changes."""
-    path = Path(out) / "recipe.json"
-    if not path.exists():
-        return
-    changes = recipe_changes(json.loads(path.read_text()), recipe)
-    if changes and allow_changed:
-        log.warning("out: %s goes on with a changed recipe: %s", out, ", ".join(changes))
-    elif changes:
-        raise ValueError(
-            f"out: {out} was trained with another recipe: {', '.join(changes)}; use another "
-            "--out, or --resume --allow-changed-config to go on with the new recipe"
-        )
-
-
-def latest_checkpoint(out: Path) -> Path | None:
-    pointer = out / CHECKPOINTS / LATEST
-    if not pointer.exists():
-        return None
-    path = out / CHECKPOINTS / pointer.read_text().strip()
-    return path if (path / STATE_FILE).exists() else None
 
 
 def _loader(recipe: Recipe, data, model: FourDVLA, accelerator, micro_batch: int):
@@ -270,6 +252,8 @@ class _Run:
             fsync_dir(self.out)  # holds checkpoints/, created with the first one
             replace_dir(tmp, root / name)  # every file synced before the rename, the folder after
             write_atomic(root / LATEST, name)
+            if self.recipe.keep_last:
+                prune_checkpoints(root, self.step, self.recipe.keep_last)
         accelerator.wait_for_everyone()
 
     def open_metrics(self):
