@@ -82,12 +82,12 @@ def test_a_crashed_episode_is_counted_apart_and_runs_again_on_resume(checkpoint,
         EvalJob("libero_spatial", 0, 0, 0, (("agentview", "no_such_camera"),)),
         EvalJob("libero_spatial", 0, 1, 0, (("agentview", "agentview"),)),
     ]
-    records, worker_errors = run_jobs(jobs, settings, workers=1, progress=False)
+    records, worker_errors, _ = run_jobs(jobs, settings, workers=1, progress=False)
     assert not worker_errors
     assert "no_such_camera" in records[0]["error"] and not records[0]["success"]
     assert "error" not in records[1] and records[1]["steps"] == 2
     # A crash is not a result: a resumed evaluation runs that episode again, not the other.
-    again, _ = run_jobs(jobs, settings, workers=1, progress=False)
+    again, *_ = run_jobs(jobs, settings, workers=1, progress=False)
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 3 and json.loads(lines[2])["key"] == jobs[0].key
     assert again[1] == records[1] and "no_such_camera" in again[0]["error"]

@@ -118,11 +118,12 @@ def _run(jobs, settings: EvalSettings, config, workers: int, progress: bool):
     before any worker starts."""
     check_execute(settings.execute, config.chunk)
     tick = time.perf_counter()
-    records, worker_errors = run_jobs(jobs, settings, workers, progress)
+    records, worker_errors, host = run_jobs(jobs, settings, workers, progress)
     finished = {r["key"] for r in records}
     missing = [job.key for job in jobs if job.key not in finished]
-    info = summarise(
-        records, protocol(settings, jobs), time.perf_counter() - tick, missing, worker_errors
-    )
+    facts = protocol(settings, jobs)
+    if host is not None:
+        facts["model_host"] = host  # this run's batches (a resumed one's own)
+    info = summarise(records, facts, time.perf_counter() - tick, missing, worker_errors)
     (Path(settings.out) / INFO_FILE).write_text(json.dumps(info, indent=2))
     return info

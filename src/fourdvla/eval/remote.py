@@ -56,14 +56,16 @@ def served_model(uri: str) -> ServedModel:
     )
 
 
-class RemotePolicy:
-    """``FourDVLAPolicy``'s ``reset`` and ``act`` with the model in a server."""
+class ClientPolicy:
+    """``FourDVLAPolicy``'s ``reset`` and ``act`` with the model elsewhere, behind ``client``
+    (``infer``, ``observe``, ``reset`` and ``close`` of one session: a policy server's, or the
+    evaluation's own model host, ``fourdvla.eval.batched``), for a model predicting ``chunk``
+    actions that reads the frames between predictions where ``needs_every_frame``."""
 
-    def __init__(self, uri: str, execute: int = 1, timeout: float | None = 120.0):
-        self.client = PolicyClient(uri, port=None, timeout=timeout)
-        served = served_model(uri)
-        self.execute = check_execute(execute, served.chunk)
-        self.needs_every_frame = served.needs_every_frame
+    def __init__(self, client, chunk: int, needs_every_frame: bool, execute: int = 1):
+        self.client = client
+        self.execute = check_execute(execute, chunk)
+        self.needs_every_frame = needs_every_frame
         self._queue: deque[np.ndarray] = deque()
 
     def reset(self) -> None:
@@ -71,13 +73,13 @@ class RemotePolicy:
         self._queue.clear()
 
     def wants_observation(self) -> bool:
-        """As ``FourDVLAPolicy.wants_observation``, by the server's word."""
+        """As ``FourDVLAPolicy.wants_observation``, by the model's word."""
         return not self._queue or self.needs_every_frame
 
     def act(self, observation: dict | None) -> np.ndarray:
         """One observation -> the (7,) action to execute now (chunks as ``FourDVLAPolicy.act``
         executes them: the frames in between only join the history, and are not sent where
-        the server reads none)."""
+        the model reads none)."""
         if self._queue:
             if self.needs_every_frame:
                 self.client.observe(observation)
@@ -88,3 +90,12 @@ class RemotePolicy:
 
     def close(self) -> None:
         self.client.close()
+
+
+class RemotePolicy(ClientPolicy):
+    """``FourDVLAPolicy``'s ``reset`` and ``act`` with the model in a server."""
+
+    def __init__(self, uri: str, execute: int = 1, timeout: float | None = 120.0):
+        served = served_model(uri)
+        client = PolicyClient(uri, port=None, timeout=timeout)
+        super().__init__(client, served.chunk, served.needs_every_frame, execute)

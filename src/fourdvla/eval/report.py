@@ -5,7 +5,8 @@
 the crashed episodes (``n_crashed``, with each one's error under ``overall.errors``),
 the success per seed with its mean and standard deviation (the paper's table), and records the
 protocol actually used: suite, tasks, init states, seeds, step limits, wait steps, image
-orientation, renderer, resolution, package versions and the checkpoint's hash. Episodes that did
+orientation, renderer, resolution, package versions, the checkpoint's hash and where the model
+ran (the path, device and dtype). Episodes that did
 not run are listed as missing, with ``overall.complete`` false.
 """
 
@@ -17,11 +18,9 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from fourdvla.eval.rollout import EvalJob
-from fourdvla.eval.runner import EvalSettings, model_identity
-from fourdvla.hardware import runtime_dtype
+from fourdvla.eval.runner import EvalSettings, dtype_name, inference_dtype, model_identity
 from fourdvla.sim.cameras import TEST_AZIMUTHS, TRAIN_AZIMUTHS, view_name
 from fourdvla.sim.env import MAX_STEPS, WAIT_STEPS, render_mode, renderer
 
@@ -158,23 +157,22 @@ def protocol(settings: EvalSettings, jobs: Sequence[EvalJob]) -> dict:
         "render_mode": render_mode(settings.antialias, settings.reflections),
         "chunk_execution": f"first {settings.execute} action(s) of each prediction, then re-plan",
         **model_identity(settings),
-        **({} if settings.server else {"model_dtype": model_dtype(settings)}),
-        **({"server": settings.server} if settings.server else {}),
+        **inference(settings),
         "packages": package_versions(),
         **settings.extra,
     }
 
 
-def model_dtype(settings: EvalSettings) -> str:
-    """The dtype the workers run the checkpoint in (its stored one, or float32 for half
-    precision on a CPU without bf16 units: ``hardware.runtime_dtype``)."""
-    from safetensors import safe_open
-
-    with safe_open(str(Path(settings.checkpoint) / "model.safetensors"), "pt") as f:
-        stored = f.get_slice("action_query").get_dtype()
-    names = {"F32": torch.float32, "BF16": torch.bfloat16, "F16": torch.float16}
-    dtype = runtime_dtype(names.get(stored, torch.float32), settings.device)
-    return str(dtype).removeprefix("torch.")
+def inference(settings: EvalSettings) -> dict:
+    """Where the model ran: the path (``inference``: per-worker, batched or server), the server's
+    URI, or the device and the dtype (``model_dtype``)."""
+    if settings.server:
+        return {"inference": "server", "server": settings.server}
+    return {
+        "inference": settings.inference,
+        "device": settings.device,
+        "model_dtype": dtype_name(inference_dtype(settings)),
+    }
 
 
 def task_table(info: dict) -> str:

@@ -1,17 +1,22 @@
 """Episodes over worker processes, resumable.
 
-Each worker (``fourdvla.jobs``) loads the checkpoint once and keeps one simulator while the task
-and cameras stay the same. Each finished episode is appended to ``episodes.jsonl`` at once, so an
-interrupted evaluation resumes and skips what is done; an episode that crashes is recorded with
-its error and counted apart (``n_crashed``), the run goes on, and a resumed evaluation runs it
-again. ``settings.json`` holds what the stored episodes
-depend on (the checkpoint's hash, resolution, step limit, chunk execution, reset mode); resuming
-with other settings is refused. Episodes that never ran (the checkpoint failed to load, a worker
-died) are left for the next run.
+Each worker (``fourdvla.jobs``) keeps one simulator while the task and cameras stay the same. On
+the per-worker path each worker loads the checkpoint once; on the batched path (the default on
+a GPU) the evaluating process holds the one model and answers every worker's steps, batched
+(``fourdvla.eval.batched``); with ``server`` a policy server does (``fourdvla.eval.remote``).
+
+Each finished episode is appended to ``episodes.jsonl`` at once, so an interrupted evaluation
+resumes and skips what is done; an episode that crashes is recorded with its error and counted
+apart (``n_crashed``), the run goes on, and a resumed evaluation runs it again.
+``settings.json`` holds what the stored episodes depend on (the checkpoint's hash, resolution,
+step limit, chunk execution, reset mode, the device's kind and the dtype); resuming with other
+settings is refused. Episodes that never ran (the checkpoint failed to load, a worker died) are
+left for the next run.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import json
@@ -24,9 +29,11 @@ from pathlib import Path
 
 import torch
 
+from fourdvla.eval.batched import HostAddress, ModelHost, hosted_policy
 from fourdvla.eval.remote import RemotePolicy, served_model
 from fourdvla.eval.rollout import EvalJob, crashed_record, run_episode
-from fourdvla.jobs import Resources, row, run
+from fourdvla.hardware import resolve_dtype, runtime_dtype
+from fourdvla.jobs import Resources, error_reason, row, run
 from fourdvla.model import FourDVLA
 from fourdvla.policy import FourDVLAPolicy
 from fourdvla.sim.env import rig_env
@@ -49,10 +56,19 @@ class EvalSettings:
             every step.
         antialias / reflections: the render mode (``LiberoEnv``); evaluate as the training
             data was rendered.
-        videos_per_task: rollout videos kept per task; device: where the model runs.
+        videos_per_task: rollout videos kept per task.
+        device: where the model runs ("cpu", "cuda", "cuda:N").
+        dtype: what it runs in: "float32", "bfloat16", "float16", or "auto": on a GPU bfloat16
+            where it has it, float16 otherwise (``hardware.resolve_dtype``); on the CPU the
+            checkpoint's own dtype, float32 for half precision on a CPU without bf16 units
+            (``hardware.runtime_dtype``).
+        batched: one model in this process answers every simulator worker's steps, batched
+            (``fourdvla.eval.batched``); False: each worker loads its own; None: batched on a
+            GPU, per worker on the CPU.
         extra: facts added to the report's protocol.
         server: a policy server's ws:// URI that runs the model instead of ``checkpoint``
-            (``fourdvla.eval.remote``; the server names its checkpoint in the report).
+            (``fourdvla.eval.remote``; the server names its checkpoint in the report, and its
+            device and dtype are its own).
     """
 
     checkpoint: str
@@ -66,12 +82,62 @@ class EvalSettings:
     reflections: bool = True
     videos_per_task: int = 1
     device: str = "cpu"
+    dtype: str = "auto"
+    batched: bool | None = None
     extra: dict = field(default_factory=dict)
     server: str = ""
 
     def __post_init__(self):  # paths as strings: they go into JSON reports
         object.__setattr__(self, "checkpoint", str(self.checkpoint))
         object.__setattr__(self, "out", str(self.out))
+        try:
+            torch.device(self.device)
+        except RuntimeError as exc:
+            raise ValueError(f"device: {self.device!r} is not a torch device ({exc})") from None
+        if self.dtype != "auto":
+            resolve_dtype(self.dtype)  # ValueError naming the choices
+        if self.server and (self.device, self.dtype, self.batched) != ("cpu", "auto", None):
+            raise ValueError(
+                "server: the model runs in the server, on its own device and dtype; leave "
+                "device, dtype and batched unset"
+            )
+
+    @property
+    def inference(self) -> str:
+        """Which path runs the model: "server", "batched" or "per-worker"."""
+        if self.server:
+            return "server"
+        batched = self.batched
+        if batched is None:
+            batched = torch.device(self.device).type == "cuda"
+        return "batched" if batched else "per-worker"
+
+
+def stored_dtype(checkpoint: str | Path) -> torch.dtype | None:
+    """The dtype a checkpoint's weights are stored in (read from the safetensors header); None
+    where they cannot be read (loading them then fails, saying why)."""
+    from safetensors import SafetensorError, safe_open
+
+    try:
+        with safe_open(str(Path(checkpoint) / "model.safetensors"), "pt") as f:
+            stored = f.get_slice("action_query").get_dtype()
+    except (OSError, SafetensorError):
+        return None
+    names = {"F32": torch.float32, "BF16": torch.bfloat16, "F16": torch.float16}
+    return names.get(stored, torch.float32)
+
+
+def inference_dtype(settings: EvalSettings) -> torch.dtype | None:
+    """The dtype the model runs in (``EvalSettings.dtype``; None: the checkpoint's, unreadable)."""
+    if settings.dtype != "auto":
+        return resolve_dtype(settings.dtype)
+    if torch.device(settings.device).type == "cpu":  # as evaluations ran before the setting
+        return runtime_dtype(stored_dtype(settings.checkpoint), settings.device)
+    return resolve_dtype("auto", settings.device)
+
+
+def dtype_name(dtype: torch.dtype | None) -> str:
+    return "unknown" if dtype is None else str(dtype).removeprefix("torch.")
 
 
 def checkpoint_hash(checkpoint: str | Path) -> str:
@@ -102,7 +168,14 @@ def model_identity(settings: EvalSettings) -> dict:
 
 
 def settings_fingerprint(settings: EvalSettings) -> dict:
-    """What an episode's result depends on besides its job key."""
+    """What an episode's result depends on besides its job key (a server's device and dtype
+    are its own)."""
+    here = {}
+    if not settings.server:
+        here = {
+            "device": torch.device(settings.device).type,
+            "dtype": dtype_name(inference_dtype(settings)),
+        }
     return {
         "checkpoint_sha256": model_identity(settings)["checkpoint_sha256"],
         "height": settings.height,
@@ -112,14 +185,24 @@ def settings_fingerprint(settings: EvalSettings) -> dict:
         "hard_reset": settings.hard_reset,
         "antialias": settings.antialias,
         "reflections": settings.reflections,
+        **here,
     }
 
 
 # Settings added after evaluations were stored: a stored fingerprint without one ran with this.
-ADDED_SETTINGS = {"reflections": True}
+ADDED_SETTINGS = {"reflections": True, "device": "cpu"}
 
 
-def _check_settings(out: Path, fingerprint: dict, has_episodes: bool) -> None:
+def added_settings(settings: EvalSettings) -> dict:
+    """``ADDED_SETTINGS`` and the dtype an evaluation stored without one ran in: the
+    checkpoint's on the CPU."""
+    if settings.server:
+        return ADDED_SETTINGS
+    dtype = runtime_dtype(stored_dtype(settings.checkpoint), "cpu")
+    return {**ADDED_SETTINGS, "dtype": dtype_name(dtype)}
+
+
+def _check_settings(out: Path, fingerprint: dict, has_episodes: bool, added: dict) -> None:
     """Refuse to resume episodes produced under other settings; then record the settings."""
     path = out / SETTINGS_FILE
     if has_episodes:
@@ -136,7 +219,7 @@ def _check_settings(out: Path, fingerprint: dict, has_episodes: bool) -> None:
         differ = [
             f"{k} {show(stored.get(k))!r} (now {show(v)!r})"
             for k, v in fingerprint.items()
-            if stored.get(k, ADDED_SETTINGS.get(k)) != v
+            if stored.get(k, added.get(k)) != v
         ]
         if differ:
             raise ValueError(
@@ -148,20 +231,33 @@ def _check_settings(out: Path, fingerprint: dict, has_episodes: bool) -> None:
     os.replace(partial_file, path)  # atomic: a crash never leaves a half-written fingerprint
 
 
-def _load_policy(settings: EvalSettings) -> FourDVLAPolicy | RemotePolicy:
+def load_model(settings: EvalSettings) -> FourDVLA:
+    """The checkpoint's model on the settings' device, in their dtype."""
+    dtype = inference_dtype(settings)
+    return FourDVLA.from_pretrained(settings.checkpoint, dtype=dtype, device=settings.device)
+
+
+def _load_policy(settings: EvalSettings, host: HostAddress | None):
     if settings.server:
         return RemotePolicy(settings.server, execute=settings.execute)
+    if host is not None:
+        return hosted_policy(host, execute=settings.execute)
     torch.set_num_threads(1)  # the workers share the cores
-    model = FourDVLA.from_pretrained(settings.checkpoint, device=settings.device)
-    return FourDVLAPolicy(model, execute=settings.execute)
+    return FourDVLAPolicy(load_model(settings), execute=settings.execute)
 
 
-def _evaluate(item: tuple[EvalJob, str | None], resources: Resources, settings: EvalSettings):
+def _evaluate(
+    item: tuple[EvalJob, str | None],
+    resources: Resources,
+    settings: EvalSettings,
+    host: HostAddress | None = None,
+):
     """One episode in a worker. The row: ``written`` with its ``record``, a crashed episode's
-    too; the job fails (it did not run) only when the checkpoint cannot be loaded."""
+    too; the job fails (it did not run) only when the checkpoint cannot be loaded (or the
+    model host reached)."""
     job, video = item
     source = settings.server or settings.checkpoint
-    policy = resources.get("policy", source, lambda: _load_policy(settings))
+    policy = resources.get("policy", source, lambda: _load_policy(settings, host))
     try:
         env = resources.get(
             "env",
@@ -207,27 +303,46 @@ def _stored_records(path: Path) -> dict[str, dict]:
     return done
 
 
-def run_jobs(
-    jobs: Sequence[EvalJob], settings: EvalSettings, workers: int = 1, progress: bool = True
-) -> tuple[list[dict], list[str]]:
-    """Run what ``episodes.jsonl`` does not have yet. Returns the records of the episodes done
-    (in job order) and why the others did not run (each reason with its count); the jobs
-    without a record are run again on resume."""
-    out = Path(settings.out)
-    out.mkdir(parents=True, exist_ok=True)
-    done_file = out / EPISODES_FILE
-    done = _stored_records(done_file)
-    _check_settings(out, settings_fingerprint(settings), has_episodes=bool(done))
-    first = {}  # the first (init state, seed) of each task and camera set gets a video
+def _todo(jobs: Sequence[EvalJob], settings: EvalSettings, done: dict) -> list[tuple]:
+    """The jobs without a record, each with its video path (or None): the first init states and
+    seeds of each task and camera set get videos."""
+    first = {}
     for job in jobs:
         first.setdefault((job.suite, job.task, job.camera_map), []).append(job.key)
     videos = {k for keys in first.values() for k in keys[: settings.videos_per_task]}
-    todo = [
+    return [
         (job, _video_path(settings, job) if job.key in videos else None)
         for job in jobs
         if job.key not in done
     ]
-    with open(done_file, "a") as f:
+
+
+def _open_host(settings: EvalSettings, todo: list) -> tuple[ModelHost | None, str | None]:
+    """The batched path's model host (None on the other paths, or with nothing to do), or why
+    the model cannot be loaded: then, as when no worker can load it, no episode runs."""
+    if settings.inference != "batched" or not todo:
+        return None, None
+    try:
+        return ModelHost(load_model(settings)), None
+    except Exception as exc:  # noqa: BLE001 - reported as the reason the episodes did not run
+        return None, error_reason(exc)
+
+
+def run_jobs(
+    jobs: Sequence[EvalJob], settings: EvalSettings, workers: int = 1, progress: bool = True
+) -> tuple[list[dict], list[str], dict | None]:
+    """Run what ``episodes.jsonl`` does not have yet. Returns the records of the episodes done
+    (in job order), why the others did not run (each reason with its count; the jobs without a
+    record are run again on resume) and, on the batched path, what the model host did
+    (``batched.HostStats``; None otherwise)."""
+    out = Path(settings.out)
+    out.mkdir(parents=True, exist_ok=True)
+    done_file = out / EPISODES_FILE
+    done = _stored_records(done_file)
+    _check_settings(out, settings_fingerprint(settings), bool(done), added_settings(settings))
+    todo = _todo(jobs, settings, done)
+    host, unloaded = _open_host(settings, todo)
+    with host or contextlib.nullcontext(), open(done_file, "a") as f:
 
         def store(result: dict) -> None:
             if result["status"] == "written":
@@ -236,19 +351,23 @@ def run_jobs(
                 os.fsync(f.fileno())
                 done[result["key"]] = result["record"]
 
-        rows = run(
-            partial(_evaluate, settings=settings),
-            todo,
-            workers,
-            describe=lambda item: {"key": item[0].key},
-            progress=progress,
-            desc="episodes",
-            initial=len(jobs) - len(todo),
-            postfix=lambda _: {
-                "success": f"{sum(r['success'] for r in done.values())}/{len(done)}"
-            },
-            on_row=store,
-        )
+        if unloaded:
+            rows = [row("failed", unloaded, key=job.key) for job, _ in todo]
+        else:
+            rows = run(
+                partial(_evaluate, settings=settings, host=host and host.address),
+                todo,
+                workers,
+                describe=lambda item: {"key": item[0].key},
+                progress=progress,
+                desc="episodes",
+                initial=len(jobs) - len(todo),
+                postfix=lambda _: {
+                    "success": f"{sum(r['success'] for r in done.values())}/{len(done)}"
+                },
+                on_row=store,
+            )
     not_run = Counter(r["reason"] for r in rows if r["status"] == "failed")
     errors = [f"{reason} ({n} episodes did not run)" for reason, n in not_run.items()]
-    return [done[job.key] for job in jobs if job.key in done], errors
+    stats = host.stats.to_dict() if host is not None else None
+    return [done[job.key] for job in jobs if job.key in done], errors, stats
