@@ -85,14 +85,10 @@ def _close_open_envs() -> None:
     gc.collect()  # render contexts of simulations a hard reset replaced, still in cycles
 
 
-# robosuite's advice, on its first import in every process, to set up a private macro file: the
-# project sets nothing through macros, so the advice is noise in every evaluation worker's log.
-MACRO_ADVICE = ("No private macro file found", "It is recommended to use a private macro file")
-
-
 def _not_macro_advice(record: logging.LogRecord) -> bool:
-    message = record.getMessage()
-    return not (message.startswith(MACRO_ADVICE) or "setup_macros.py" in message)
+    """False for robosuite's advice, at its import in every process, to set up a private macro
+    file: the project sets no macros, so it is noise in every evaluation worker's log."""
+    return not any(text in record.getMessage() for text in ("macro file", "setup_macros.py"))
 
 
 def _libero():
