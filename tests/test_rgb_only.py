@@ -241,6 +241,9 @@ def test_lerobot_v3_converts_spans_of_shared_videos_and_skips_bad_episodes(tmp_p
 
 
 def test_lerobot_v3_missing_or_broken_info_json_raises_naming_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"dataset: .*nothing: no such folder"):
+        convert_lerobot_v3(tmp_path / "nothing", tmp_path / "store", progress=False)
+    (tmp_path / "nothing").mkdir()
     with pytest.raises(ValueError, match=r"meta/info\.json"):
         convert_lerobot_v3(tmp_path / "nothing", tmp_path / "store", progress=False)
     (tmp_path / "bad" / "meta").mkdir(parents=True)

@@ -1,5 +1,5 @@
-"""Checkpoints by Hugging Face repository id: resolution through huggingface_hub's cache, and
-upload.
+"""Checkpoints (and datasets) by Hugging Face repository id: resolution through huggingface_hub's
+cache, and upload.
 
 A checkpoint name is a local folder when that folder exists (a local folder always wins); a
 name that cannot be a repository id and is no folder is an error at once ("no such folder");
@@ -48,8 +48,28 @@ def resolve_checkpoint(
     token: str | bool | None = None,
 ) -> Path:
     """The local folder of checkpoint ``name``: the folder itself if it exists (the caller reports
-    what it lacks), else the cached snapshot of the Hub repository ``name`` at ``revision``
-    (default "main"), downloaded unless offline.
+    what it lacks), else the cached snapshot of the Hub model repository ``name`` at
+    ``revision`` (default "main"), downloaded unless offline (``resolve_snapshot``)."""
+    return resolve_snapshot(
+        name, revision=revision, cache_dir=cache_dir, token=token, ignore_patterns=NOT_LOADED
+    )
+
+
+def resolve_snapshot(
+    name: str | Path,
+    *,
+    what: str = "checkpoint",
+    repo_type: str = "model",
+    revision: str | None = None,
+    cache_dir: str | Path | None = None,
+    token: str | bool | None = None,
+    allow_patterns: list[str] | None = None,
+    ignore_patterns: tuple[str, ...] | None = None,
+) -> Path:
+    """The local folder ``name``, or the cached snapshot of the Hub repository ``name`` (of
+    ``repo_type``: "model" or "dataset") at ``revision`` with the files of ``allow_patterns``
+    less ``ignore_patterns`` (fnmatch patterns), downloaded unless offline. ``what`` names it in
+    errors.
 
     Raises FileNotFoundError saying there is no such folder: at once when ``name`` cannot be a
     repository id (a path such as ``./run/model`` or ``/data/ckpt``), and, naming the cache too,
@@ -64,12 +84,18 @@ def resolve_checkpoint(
             )
         return path
     if not is_repo_id(name):
-        what = "is not a folder" if path.exists() else "no such folder"
-        raise FileNotFoundError(f"checkpoint: {path}: {what}")
+        problem = "is not a folder" if path.exists() else "no such folder"
+        raise FileNotFoundError(f"{what}: {path}: {problem}")
     cache = Path(cache_dir or constants.HF_HUB_CACHE).expanduser()
     try:
         folder = snapshot_download(
-            name, revision=revision, cache_dir=cache, token=token, ignore_patterns=NOT_LOADED
+            name,
+            repo_type=repo_type,
+            revision=revision,
+            cache_dir=cache,
+            token=token,
+            allow_patterns=allow_patterns,
+            ignore_patterns=list(ignore_patterns) if ignore_patterns else None,
         )
     except IncompleteSnapshotError:
         raise  # its own message says which files the cached snapshot lacks
@@ -79,15 +105,16 @@ def resolve_checkpoint(
             if constants.HF_HUB_OFFLINE
             else f"the Hub could not be reached: {exc.__cause__ or exc}"
         )
+        kind = "" if repo_type == "model" else f" --repo-type {repo_type}"
         raise FileNotFoundError(
-            f"checkpoint: no such folder {name!r}, and revision {revision or 'main'!r} of "
+            f"{what}: no such folder {name!r}, and revision {revision or 'main'!r} of "
             f"the Hub repository {name!r} is not in the Hugging Face cache {cache} ({why}). "
-            f"Download it once with network access (`hf download {name}`), point HF_HUB_CACHE "
-            "at a cache that has it, or pass a local folder."
+            f"Download it once with network access (`hf download {name}{kind}`), point "
+            "HF_HUB_CACHE at a cache that has it, or pass a local folder."
         ) from exc
     except (RepositoryNotFoundError, RevisionNotFoundError) as exc:
         raise FileNotFoundError(
-            f"checkpoint: no such folder {name!r}, and the Hub refused it as a repository "
+            f"{what}: no such folder {name!r}, and the Hub refused it as a repository "
             f"(revision {revision or 'main'!r}): {exc}"
         ) from exc
     return Path(folder)
