@@ -27,8 +27,13 @@ def parser(doc: str) -> argparse.ArgumentParser:
 
 
 def machine() -> dict:
-    """The machine's facts and its 1-, 5- and 15-minute load averages now."""
-    return {**machine_facts(), "load_average": list(os.getloadavg())}
+    """The machine's facts, its GPUs (names, torch's CUDA version) and its 1-, 5- and 15-minute
+    load averages now."""
+    import torch
+
+    gpus = [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())]
+    cuda = {"gpus": gpus, "cuda": torch.version.cuda} if gpus else {}
+    return {**machine_facts(), **cuda, "load_average": list(os.getloadavg())}
 
 
 def paired(alternatives: dict[str, Callable[[], object]], rounds: int) -> dict[str, list[float]]:

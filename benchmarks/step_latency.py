@@ -33,11 +33,14 @@ prefix cache could reuse). Prints a table and the ratios to single frame; writes
     python benchmarks/step_latency.py --preset tiny --steps 4
     python benchmarks/step_latency.py --device cuda --out benchmarks/results/step_latency_gpu.json
     python benchmarks/step_latency.py --configs "single frame;MBS, cached;derived history"
+    python benchmarks/step_latency.py --preset internvl2.5-4b --device cuda --fast-init \
+        --configs "single frame;MBS, cached"          # as scripts/gpu_check.sh runs it
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import resource
@@ -103,18 +106,39 @@ def rss_mb() -> float:
 
 def build(args: argparse.Namespace):
     import torch
+    from transformers.initialization import no_init_weights
 
     from fourdvla.model import FourDVLA
 
     torch.set_num_threads(args.threads)
-    model = FourDVLA.from_preset(
-        args.preset,
-        dtype=getattr(torch, args.dtype),
-        views=tuple(args.views.split(",")),
-        window=WINDOW,
-        num_frames=6,
-    )
-    return model.to(args.device).eval()
+    with no_init_weights() if args.fast_init else contextlib.nullcontext():
+        model = FourDVLA.from_preset(
+            args.preset,
+            dtype=getattr(torch, args.dtype),
+            views=tuple(args.views.split(",")),
+            window=WINDOW,
+            num_frames=6,
+        )
+    model = model.to(args.device).eval()
+    if args.fast_init:
+        draw_weights(model)
+    return model
+
+
+def draw_weights(model) -> None:
+    """Random weights drawn where the model is (--fast-init): normal(0, 0.02) matrices, norms'
+    scales 1, every other vector 0. The timings do not depend on the values, and on a CPU the
+    library's initialisation of the 4B takes minutes (a GPU draws them in a moment)."""
+    import torch
+
+    with torch.no_grad():
+        for name, param in model.named_parameters():
+            if param.ndim >= 2:
+                param.normal_(0.0, 0.02)
+            elif "norm" in name and name.endswith("weight"):
+                param.fill_(1.0)
+            else:
+                param.zero_()
 
 
 def counted_gflops(fn) -> float:
@@ -310,6 +334,12 @@ def main() -> None:
         help=f"separated by ';', single frame first (default: all of {'; '.join(CONFIGS)}), or "
         f"the name of a group: {', '.join(GROUPS)}",
     )
+    parser.add_argument(
+        "--fast-init",
+        action="store_true",
+        help="skip the library's CPU initialisation and draw the weights on the device (the "
+        "timings do not depend on them; the 4B's CPU init takes minutes)",
+    )
     parser.add_argument("--out", help="write the results as JSON here")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -336,7 +366,7 @@ def main() -> None:
         cmd = [sys.executable, __file__, "--worker", worker]
         for flag in ("preset", "dtype", "views", "warmup", "steps", "threads", "device"):
             cmd += [f"--{flag}", str(getattr(args, flag))]
-        cmd += ["--configs", ";".join(args.configs)]
+        cmd += ["--configs", ";".join(args.configs)] + ["--fast-init"] * args.fast_init
         print(f"running {worker} ...", file=sys.stderr, flush=True)
         out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
         return json.loads(out.strip().splitlines()[-1])

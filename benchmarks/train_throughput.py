@@ -26,6 +26,8 @@ figures are only as steady as it is.
     python benchmarks/train_throughput.py --out benchmarks/results/train_throughput_cpu.json
     python benchmarks/train_throughput.py --configs demo-cpu --steps 10
     python benchmarks/train_throughput.py --device cuda --out train_throughput_gpu.json
+    python benchmarks/train_throughput.py --device cuda --configs internvl2.5-1b --processes 1 \
+        --batch-1b 16 --steps-1b 8 --warmup 2      # as scripts/gpu_check.sh runs it
 """
 
 from __future__ import annotations
@@ -45,15 +47,16 @@ from pathlib import Path
 CONFIGS = ("demo-cpu", "internvl2.5-1b")
 
 
-def recipe_for(config: str, batch: int, checkpointing: bool):
+def recipe_for(config: str, batch: int, checkpointing: bool, preset: str = "internvl2.5-1b"):
     """The recipe of ``config`` at global batch ``batch``, without loader workers (the batches
-    are loaded before the timing, and the trainer takes workers' cores from the processes')."""
+    are loaded before the timing, and the trainer takes workers' cores from the processes');
+    ``preset``: the architecture under libero-finetune's model (``--preset-1b``)."""
     from fourdvla.train import get_recipe
 
     changes = {"batch_size": batch, "num_workers": 0, "gradient_checkpointing": checkpointing}
     if config == "demo-cpu":
         return dataclasses.replace(get_recipe("demo-cpu"), **changes)
-    return dataclasses.replace(get_recipe("libero-finetune"), preset="internvl2.5-1b", **changes)
+    return dataclasses.replace(get_recipe("libero-finetune"), preset=preset, **changes)
 
 
 def build_store(root: Path, views: tuple[str, ...], size: int, samples: int) -> None:
@@ -100,7 +103,7 @@ def worker(args: argparse.Namespace) -> None:
 
     from fourdvla.train import engine, trainer
 
-    recipe = recipe_for(args.config, args.batch, args.checkpointing)
+    recipe = recipe_for(args.config, args.batch, args.checkpointing, args.preset_1b)
     out = Path(args.result_dir) / "run"
     accelerator = engine.make_accelerator(recipe, out, wandb=False)
     set_seed(recipe.seed)
@@ -166,6 +169,8 @@ def measure(
             str(args.warmup),
             "--steps",
             str(steps),
+            "--preset-1b",
+            args.preset_1b,
         ]
         if checkpointing:
             command.append("--checkpointing")
@@ -188,6 +193,7 @@ def measure(
     step_s = statistics.median(ranks[0]["step_s"])
     return {
         "config": config,
+        "preset": recipe_for(config, batch, checkpointing, args.preset_1b).preset,
         "processes": processes,
         "gradient_checkpointing": checkpointing,
         "batch": batch,
@@ -264,6 +270,11 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5, help="timed steps, demo-cpu")
     parser.add_argument("--steps-1b", type=int, default=2, help="timed steps, the 1B")
     parser.add_argument(
+        "--preset-1b",
+        default="internvl2.5-1b",
+        help="the architecture of the internvl2.5-1b configuration (tiny: a quick dry run)",
+    )
+    parser.add_argument(
         "--one-thread",
         default=",".join(CONFIGS),
         help="configs also run as one process on one thread",
@@ -292,7 +303,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for config in args.configs.split(","):
-            model = recipe_for(config, 1, False).model_config()
+            model = recipe_for(config, 1, False, args.preset_1b).model_config()
             steps = args.warmup + max(args.steps, args.steps_1b)
             data = Path(tmp) / config
             samples = steps * max(args.batch_demo, args.batch_1b)
