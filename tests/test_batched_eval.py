@@ -4,6 +4,8 @@ step, and writes the same episodes; eval_info.json says which path, device and d
 
 import json
 from dataclasses import replace
+from multiprocessing import AuthenticationError
+from multiprocessing.connection import Client
 
 import numpy as np
 import pytest
@@ -65,12 +67,15 @@ def test_a_hosted_policy_acts_as_the_policy_in_process(chunked):
         env.close()
 
 
-def test_a_bad_observation_fails_its_own_step_only(chunked):
+def test_strangers_are_refused_and_a_bad_observation_fails_its_own_step_only(chunked):
     model, _ = chunked
     with ModelHost(model) as host:
+        with pytest.raises(AuthenticationError):  # the socket is local, but not open to all
+            Client(host.address.address, family="AF_UNIX", authkey=b"guessed")
         policy = hosted_policy(host.address)
         with pytest.raises(ValueError, match="instruction"):
             policy.act({"cameras": {}})
+        policy.reset()  # the session goes on
         policy.close()
 
 

@@ -20,8 +20,9 @@ import logging
 import secrets
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from functools import partial
+from multiprocessing import AuthenticationError
 from multiprocessing.connection import Client, Connection, Listener, wait
 
 import numpy as np
@@ -60,10 +61,7 @@ class HostStats:
     encode_s: float = 0.0
 
     def to_dict(self) -> dict:
-        return {
-            **self.__dict__,
-            "mean_batch": self.steps / self.batches if self.batches else 0.0,
-        }
+        return {**asdict(self), "mean_batch": self.steps / self.batches if self.batches else 0.0}
 
 
 class ModelHost:
@@ -118,7 +116,7 @@ class ModelHost:
         while not self._closing.is_set():
             try:
                 conn = self._listener.accept()
-            except OSError:  # closed, or a client that failed the authentication
+            except (OSError, EOFError, AuthenticationError):  # closed, or a stranger
                 continue
             with self._lock:
                 self._joined.append(conn)
