@@ -34,6 +34,9 @@ class Logged:
     def reset(self):
         self.policy.reset()
 
+    def wants_observation(self):
+        return self.policy.wants_observation()
+
     def act(self, observation):
         self.actions.append(self.policy.act(observation))
         return self.actions[-1]
