@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import yaml
 from huggingface_hub import constants
-from test_rgb_only import LEROBOT_PREPROCESSING, build_lerobot
+from lerobot_data import LEROBOT_PREPROCESSING, build_lerobot
 
 from fourdvla.calibration import EndEffector
 from fourdvla.data.lerobot_layout import LIBERO, LeRobotLayout, load_layout

@@ -6,8 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from test_data import make_episode
-from test_train import FAST
+from helpers import FAST, make_episode
 
 from fourdvla.data.store import EpisodeStore
 from fourdvla.train import RECIPES, get_recipe, train
