@@ -285,22 +285,25 @@ PILOT_SEED = 100  # not a protocol seed: the pilot sets the protocol's pretraini
 
 @dataclass(frozen=True)
 class PilotProtocol:
-    """``fourdvla experiment pretrain-pilot``: the corpus pretrained for ``steps`` at
-    ``seed`` with each (preset, arm) of ``runs``, to read the protocol's pretraining length and
-    model size off their loss curves before any protocol run."""
+    """``fourdvla experiment pretrain-pilot``: the corpus pretrained at ``seed`` with each
+    (preset, arm, steps) of ``runs``, to read the protocol's pretraining length and model size
+    off their loss curves before any protocol run (the larger preset, about 4x the step time,
+    for fewer steps: its loss against tiny's at equal steps says whether tiny is too small)."""
 
     corpus: Corpus = field(default_factory=Corpus)
-    pretraining: Pretraining = field(
-        default_factory=lambda: Pretraining(steps=5000, checkpoint_every=1000)
+    pretraining: Pretraining = field(default_factory=lambda: Pretraining(checkpoint_every=1000))
+    runs: tuple[tuple[str, str, int], ...] = (
+        ("tiny", "rgb", 4000),
+        ("tiny", "3d", 4000),
+        ("small", "3d", 2000),
     )
-    runs: tuple[tuple[str, str], ...] = (("tiny", "rgb"), ("tiny", "3d"), ("small", "3d"))
     seed: int = PILOT_SEED
     seeds: tuple[int, ...] = (PILOT_SEED,)
 
     @classmethod
     def quick(cls) -> PilotProtocol:
         quick = PretrainProtocol.quick()
-        return cls(corpus=quick.corpus, pretraining=quick.pretraining, runs=(("tiny", "3d"),))
+        return cls(corpus=quick.corpus, pretraining=quick.pretraining, runs=(("tiny", "3d", 4),))
 
 
 def run_pilot(
@@ -315,13 +318,13 @@ def run_pilot(
     """Pretrain each pilot run (resumable); then ``report``. ``ablate`` and ``seeds`` are not
     used (one seed, no ablation)."""
     out, folder = Path(out), ResultsFolder(results, protocol, "pretrain-pilot")
-    for preset, arm in protocol.runs:
+    for preset, arm, steps in protocol.runs:
         name = f"{preset}-{arm}_seed{protocol.seed}"
         if folder.load(name) is not None:
             continue
         store = store_of(out, protocol.corpus)
         record(protocol.corpus, store, workers, progress)
-        pretraining = replace(protocol.pretraining, preset=preset)
+        pretraining = replace(protocol.pretraining, preset=preset, steps=steps)
         recipe = pretraining.recipe(protocol.corpus, arm, protocol.seed)
         run_dir = out / "pilot" / name
         train_s = train_run(recipe, store, run_dir, progress)
