@@ -28,7 +28,9 @@ class Served:
     def __init__(self, model, executor=None, adapter=None, recorder=None, about=None, **options):
         self.config = ServeConfig(port=free_port(), **options)
         self.app = create_app(model, self.config, executor, adapter, recorder, about)
-        self.server = uvicorn.Server(uvicorn_config(self.app, self.config, log_level="warning"))
+        requests = self.app.state.requests
+        config = uvicorn_config(self.app, self.config, requests, log_level="warning")
+        self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.thread.start()
         deadline = time.time() + 30

@@ -45,6 +45,7 @@ def _set(obs, path, value):
 
 
 CAM = ("cameras", "agentview")
+FAR = np.array([[1.0, 0, 0, 2e3], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])  # 2 km away
 BAD = [
     (("instruction",), KeyError, "instruction: missing"),
     (("instruction",), "  ", "instruction"),
@@ -66,6 +67,15 @@ BAD = [
     ((*CAM, "cam_to_base"), np.full((4, 4), np.inf), r"\['cam_to_base'\]: must be finite"),
     (("state",), np.zeros((2, 2)), "state"),
     (("state",), np.array([np.nan]), "state"),
+    # Finite, but out of physical range: the model's float32 points would overflow.
+    ((*CAM, "depth"), np.full((24, 32), 1500.0, np.float32), r"\['depth'\]: values beyond"),
+    ((*CAM, "K"), np.array([[1e-3, 0, 16], [0, 30, 12], [0, 0, 1]]), r"\['K'\]: focal"),
+    ((*CAM, "K"), np.array([[30.0, 0, 16], [0, 1e7, 12], [0, 0, 1]]), r"\['K'\]: focal"),
+    ((*CAM, "K"), np.array([[30.0, 0, 2e6], [0, 30, 12], [0, 0, 1]]), r"\['K'\]: principal"),
+    ((*CAM, "K"), np.array([[30.0, 40, 16], [0, 30, 12], [0, 0, 1]]), r"\['K'\]: skew"),
+    ((*CAM, "cam_to_base"), FAR, r"\['cam_to_base'\]: translation of 2e\+03 m is beyond"),
+    (("instruction",), "pick \ud800 up", r"instruction: not valid Unicode"),
+    (("cameras", 7), {}, r"cameras: names must be strings, got 7"),
 ]
 
 

@@ -34,6 +34,22 @@ from fourdvla.observation import validate_observation
 from fourdvla.sampling import history_offsets, thumbnail_phi
 
 
+class NonFiniteAction(RuntimeError):
+    """The model predicted a NaN or an infinite action: it is never returned, and the frame of
+    that step is not kept (the step is undone)."""
+
+
+def check_actions(actions: np.ndarray) -> np.ndarray:
+    """``actions`` if every value is finite, else NonFiniteAction: the last check before an
+    action can reach a robot."""
+    if not np.isfinite(actions).all():
+        raise NonFiniteAction(
+            "the model predicted a non-finite action (NaN or inf); nothing is executed and the "
+            "frame is not kept"
+        )
+    return actions
+
+
 @dataclass
 class _Frame:
     phi: np.ndarray
@@ -206,8 +222,12 @@ class FourDVLAPolicy:
     @torch.no_grad()
     def observe(self, observation: dict) -> None:
         """Take a frame into the window without predicting: for the steps in which the robot
-        executes the rest of a predicted chunk, so the history stays the one training saw."""
-        self._push(validate_observation(observation, self.config.views))
+        executes the rest of a predicted chunk, so the history stays the one training saw.
+        ``discard`` undoes it (its client left before the reply)."""
+        obs = validate_observation(observation, self.config.views)
+        before = (self._frames.copy(), self._timestep, self.last_offsets)
+        self._push(obs)
+        self._before_step = before
         self._timestep += 1
 
     def _push(self, obs: dict, history: ViewInputs | None = None) -> None:
@@ -218,17 +238,22 @@ class FourDVLAPolicy:
         self._frames.appendleft(frame)
 
     def discard(self) -> None:
-        """Undo the last ``prepare`` (its step failed, or its client left before the reply): the
-        episode is as it was before, so a failed step leaves no frame in the history."""
+        """Undo the last ``prepare`` or ``observe`` (its step failed, or its client left before
+        the reply): the episode is as it was before, so a failed step leaves no frame in the
+        history."""
         self._frames, self._timestep, self.last_offsets = self._before_step
 
     def finish(self, prediction: np.ndarray) -> np.ndarray:
-        """The model's (chunk, 7) normalised prediction -> the action(s) to execute."""
-        self._timestep += 1
+        """The model's (chunk, 7) normalised prediction -> the action(s) to execute;
+        NonFiniteAction (the episode untouched by it: the caller undoes the step) for a NaN or
+        inf, checked before the gripper's threshold turns a NaN into 0 and after the statistics
+        scale the rest."""
+        check_actions(prediction)
         actions = prediction.copy()
         actions[:, GRIPPER] = (prediction[:, GRIPPER] > 0).astype(np.float32)  # sigmoid > 0.5
         if self.processor.normalizer is not None:
-            actions = self.processor.normalizer.unnormalize(actions)
+            actions = check_actions(self.processor.normalizer.unnormalize(actions))
+        self._timestep += 1
         return actions[0] if self.config.chunk == 1 else actions
 
 

@@ -263,7 +263,9 @@ class FourDVLAProcessor:
 
         The image is first cropped to ``box`` (top, left, height, width in pixels; training's
         random crop) or, by default, to the centre box of ``config.crop_area``; K follows the crop
-        and the resize, so the patch points stay in the robot base frame."""
+        and the resize, so the patch points stay in the robot base frame. ValueError if a point
+        is not finite in float32, the dtype the spatial embedding computes in (the contract's
+        ranges keep them finite; this is the check where the arithmetic happens)."""
         rgb, depth, K = self._resized(camera, size, box)
         points, mask = patch_points(
             torch.from_numpy(np.ascontiguousarray(depth)),
@@ -272,7 +274,13 @@ class FourDVLAProcessor:
             self.config.patch_size,
             self.config.min_valid_fraction,
         )
-        return ViewInputs(points=points.float(), point_mask=mask, pixels=self._pixels(rgb))
+        points = points.float()
+        if not torch.isfinite(points).all():
+            raise ValueError(
+                "points: lifting the depth through K and cam_to_base overflows float32 (a depth, "
+                "focal length or translation out of physical range)"
+            )
+        return ViewInputs(points=points, point_mask=mask, pixels=self._pixels(rgb))
 
     def history_view(
         self, camera: dict, box: tuple[int, int, int, int] | None = None

@@ -47,6 +47,7 @@ from scipy.spatial.transform import Rotation
 
 from fourdvla.calibration import Calibration, resized_intrinsics
 from fourdvla.geometry import change_robot_frame, valid_depth
+from fourdvla.policy import NonFiniteAction, check_actions
 from fourdvla.serve import wire
 
 ADAPTERS = ("native", "openpi-libero", "openvla")
@@ -359,16 +360,22 @@ class Stream:
             if "cameras" not in observation:
                 return {"reset": True}
         if observation.get("observe"):
-            timing = await batcher.observe(policy, observation)
+            timing = await batcher.observe(policy, observation, anonymous=anonymous)
             if self.recording is not None:
                 self.recording.add(observation, None, time.monotonic())
             return {"observed": True, "server_timing": timing}
         actions, timing = await batcher.step(policy, observation, anonymous=anonymous)
+        reply = self.adapter.reply(actions, timing, self._notes(observation))
+        try:  # the policy checked its actions; these are the ones that leave, in the protocol's
+            check_actions(np.asarray(reply["actions"], dtype=np.float64))
+        except NonFiniteAction:
+            policy.discard()
+            raise
         if self.recording is not None:
             self.recording.add(observation, actions, time.monotonic())
         state = np.asarray(observation.get("state", np.zeros(3)), dtype=np.float64)
         self.last = Step(observation["instruction"], state[:3], actions)
-        return self.adapter.reply(actions, timing, self._notes(observation))
+        return reply
 
     def _notes(self, observation: dict) -> dict:
         """``missing_depth``: the model's views with no valid depth pixel in this request (the

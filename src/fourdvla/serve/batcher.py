@@ -2,10 +2,13 @@
 
 One guilty request fails alone: a batch whose forward raises is retried sample by sample, and a
 step that fails, times out or whose client has gone is undone in its session
-(``FourDVLAPolicy.discard``), so it leaves no frame in the history. The queue is bounded
-(``Unavailable`` past it) and every step has a deadline. Anonymous steps (HTTP requests without
-a session, which anyone can send in any number) may fill only half the queue and are served
-after the steps of sessions, so a flood of them neither refuses nor delays a robot much.
+(``FourDVLAPolicy.discard``), so it leaves no frame in the history. Observes (a frame that only
+joins the history) wait in the same queue under the same rules. The queue is bounded
+(``Unavailable`` past it) and every step has a deadline. Anonymous steps and observes (HTTP
+requests without a session, which anyone can send in any number) may fill only half the queue,
+are served after the steps of sessions and never share their batch: each runs alone, between
+the sessions' batches, so a flood of them neither refuses a robot nor makes its forward pass
+larger; and their frames are never encoded as history (nobody steps that episode again).
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ class _Step:
     future: asyncio.Future
     queued: float  # time.perf_counter() when it arrived
     anonymous: bool = False
+    observe: bool = False  # only joins the history (FourDVLAPolicy.observe)
 
 
 class Batcher:
@@ -94,35 +98,30 @@ class Batcher:
         """One step of ``policy``'s episode (``anonymous``: a one-off, served after the
         sessions' steps). Cancelling the awaiting task (its client left) drops the step, or
         undoes it if the model had already run it."""
+        return await self._submit(_Step(policy, observation, None, 0.0, anonymous))
+
+    async def observe(self, policy, observation, anonymous: bool = False) -> dict:
+        """Take a frame into the session's history without predicting (chunk execution): queued,
+        bounded, given a deadline and undone on cancellation as a step is."""
+        return await self._submit(_Step(policy, observation, None, 0.0, anonymous, observe=True))
+
+    async def _submit(self, step: _Step):
         if self.task is None:
             self.queue = asyncio.PriorityQueue()
             self.task = asyncio.get_running_loop().create_task(self._run())
-        self._admit(anonymous)
-        future = asyncio.get_running_loop().create_future()
+        self._admit(step.anonymous)
+        step.future = asyncio.get_running_loop().create_future()
+        step.queued = time.perf_counter()
         self.in_flight += 1
         try:
-            step = _Step(policy, observation, future, time.perf_counter(), anonymous)
-            self.queue.put_nowait((anonymous, next(self._arrivals), step))
-            self.anonymous_queued += anonymous
+            self.queue.put_nowait((step.anonymous, next(self._arrivals), step))
+            self.anonymous_queued += step.anonymous
             async with asyncio.timeout(self.timeout_s):
-                return await future  # a timeout or a cancellation cancels the future too
+                return await step.future  # a timeout or a cancellation cancels the future too
         except TimeoutError:
             raise TimeoutError(f"no reply within the server's {self.timeout_s} s") from None
         finally:
             self.in_flight -= 1
-
-    async def observe(self, policy, observation) -> dict:
-        """Take a frame into the session's history without predicting (chunk execution)."""
-        self._admit()
-        tick = time.perf_counter()
-        self.in_flight += 1
-        try:
-            await asyncio.get_running_loop().run_in_executor(
-                self.executor, policy.observe, observation
-            )
-        finally:
-            self.in_flight -= 1
-        return {"observe_ms": 1e3 * (time.perf_counter() - tick)}
 
     async def idle(self) -> None:
         """Return once no step or observe is in flight."""
@@ -147,19 +146,28 @@ class Batcher:
             _fail(batch, Unavailable("the policy server's batcher stopped"))
 
     async def _gather(self, batch: list) -> None:
-        """Fill ``batch`` (the caller's, so that a cancelled gather loses no step)."""
+        """Fill ``batch`` (the caller's, so that a cancelled gather loses no step): the sessions'
+        steps waiting, or one anonymous step when none is (the queue sorts them last)."""
         loop = asyncio.get_running_loop()
         batch.append(self._taken(await self.queue.get()))
+        if batch[0].anonymous:
+            return
         # Everything already waiting (it queued while the model was busy) joins at once;
         # then up to max_wait for more.
-        while len(batch) < self.max_batch and not self.queue.empty():
-            batch.append(self._taken(self.queue.get_nowait()))
         deadline = loop.time() + self.max_wait
-        while len(batch) < self.max_batch and deadline > loop.time():
-            try:
-                item = await asyncio.wait_for(self.queue.get(), deadline - loop.time())
-            except TimeoutError:
-                break
+        while len(batch) < self.max_batch:
+            if self.queue.empty():
+                if deadline <= loop.time():
+                    return
+                try:
+                    item = await asyncio.wait_for(self.queue.get(), deadline - loop.time())
+                except TimeoutError:
+                    return
+            else:
+                item = self.queue.get_nowait()
+            if item[-1].anonymous:  # no session step waits: this one waits for its own batch
+                self.queue.put_nowait(item)
+                return
             batch.append(self._taken(item))
 
     def _taken(self, item: tuple) -> _Step:
@@ -182,7 +190,7 @@ class Batcher:
                 step.future.set_result(result)
         # The replies go out now; the new frames' history encodes (needed from each
         # session's next step on) run meanwhile, batched, before the next batch.
-        policies = list({id(s.policy): s.policy for s in batch}.values())
+        policies = list({id(s.policy): s.policy for s in batch if not s.anonymous}.values())
         try:
             await loop.run_in_executor(self.executor, encode_pending, self.model, policies)
         except Exception:  # e.g. out of GPU memory
@@ -199,6 +207,10 @@ class Batcher:
         samples, owners = [], []
         for i, step in enumerate(batch):
             try:
+                if step.observe:
+                    step.policy.observe(step.observation)  # changes nothing on error
+                    results[i] = {"observe_ms": 1e3 * (time.perf_counter() - step.queued)}
+                    continue
                 samples.append(step.policy.prepare(step.observation))  # undoes itself on error
                 owners.append(i)
             except Exception as exc:  # noqa: BLE001 - the error goes back to that client only

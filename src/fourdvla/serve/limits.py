@@ -11,7 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from fourdvla.observation import validate_observation
+from fourdvla.observation import check_instruction_text, validate_observation
 from fourdvla.serve.config import ServeConfig
 
 # A token is rarely over 16 characters, so an instruction this many times longer than the token
@@ -30,12 +30,15 @@ async def read_body(request, limit: int, timeout_s: float) -> bytes:
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise BodyTooLarge(f"body of {declared} bytes is over the limit of {limit}")
     chunks, size = [], 0
-    async with asyncio.timeout(timeout_s):
-        async for chunk in request.stream():
-            size += len(chunk)
-            if size > limit:
-                raise BodyTooLarge(f"body is over the limit of {limit} bytes")
-            chunks.append(chunk)
+    try:
+        async with asyncio.timeout(timeout_s):
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > limit:
+                    raise BodyTooLarge(f"body is over the limit of {limit} bytes")
+                chunks.append(chunk)
+    except TimeoutError:
+        raise TimeoutError(f"body not received within the server's {timeout_s:g} s") from None
     return b"".join(chunks)
 
 
@@ -62,6 +65,7 @@ def check_instruction(observation, processor, max_tokens: int) -> None:
     instruction = observation.get("instruction") if isinstance(observation, dict) else None
     if not isinstance(instruction, str):
         return
+    check_instruction_text(instruction)  # the tokenizer fails on text UTF-8 cannot encode
     if len(instruction) > max_tokens * CHARS_PER_TOKEN_BOUND:
         raise ValueError(
             f"instruction: {len(instruction)} characters is over the server's limit of "
@@ -70,6 +74,10 @@ def check_instruction(observation, processor, max_tokens: int) -> None:
     tokens = len(processor.instruction_tokens(instruction))
     if tokens > max_tokens:
         raise ValueError(f"instruction: {tokens} tokens is over the server's limit of {max_tokens}")
+
+
+def _kind(value) -> str:
+    return "nil" if value is None else type(value).__name__
 
 
 def _is_reset_only(observation) -> bool:
@@ -90,8 +98,10 @@ class Admission:
 
     def _check(self, decode, data, convert):
         message = decode(data)
+        if not isinstance(message, dict):  # msgpack nil, a number, a list: no request at all
+            raise ValueError(f"message: must be a map of the request's keys, got {_kind(message)}")
         observation = convert(message) if convert is not None else message
-        if observation is None or _is_reset_only(observation):
+        if _is_reset_only(observation):
             return message, observation
         check_sizes(observation, self.config.max_image_side)
         check_instruction(observation, self.processor, self.config.max_instruction_tokens)

@@ -30,7 +30,9 @@ sessions, are run as one batched forward pass (``fourdvla.serve.batcher``). What
 cost is bounded before it is queued (``fourdvla.serve.limits``), and who may connect, and for how
 long, before it reaches the application (``fourdvla.serve.transport``); every limit is a field of
 ``ServeConfig``. Errors name the request's problem, never the server's internals (those go to
-the log). On SIGTERM the steps in flight are answered (``shutdown_grace_s``), then it stops.
+the log). On SIGTERM every request in progress, counted from its first byte, is answered or
+refused (HTTP 503, websocket close 1013) within ``shutdown_grace_s`` (``fourdvla.serve.drain``),
+then it stops.
 """
 
 from __future__ import annotations
@@ -48,11 +50,12 @@ from fastapi import FastAPI, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from fourdvla.observation import ACTION_DIM
-from fourdvla.policy import FourDVLAPolicy
+from fourdvla.policy import FourDVLAPolicy, NonFiniteAction
 from fourdvla.serve import wire
 from fourdvla.serve.adapters import HttpStreams, Native, Stream
 from fourdvla.serve.batcher import Batcher, MainThreadExecutor, Unavailable, model_thread
 from fourdvla.serve.config import LOCAL_HOSTS, ServeConfig
+from fourdvla.serve.drain import Requests, drain
 from fourdvla.serve.limits import Admission, BodyTooLarge, check_sizes
 from fourdvla.serve.limits import read_body as _read_body
 from fourdvla.serve.record import Recorder
@@ -142,7 +145,8 @@ def create_app(
     sessions = HttpSessions(model, config.max_http_sessions, config.session_idle_s)
     info = {**metadata(model), **adapter.metadata(), **(about or {})}
     streams = HttpStreams(adapter, recorder)
-    app.state.batcher, app.state.sessions = batcher, sessions
+    requests = Requests()
+    app.state.batcher, app.state.sessions, app.state.requests = batcher, sessions, requests
 
     @app.get("/healthz")
     async def healthz():
@@ -159,14 +163,19 @@ def create_app(
 
     @app.websocket("/")
     async def websocket(ws: WebSocket):
-        await ws.accept()
-        await ws.send_bytes(wire.pack(info))
-        recording = recorder and recorder.recording("websocket", adapter.views)
-        stream = Stream(adapter, recording, "websocket")
+        requests.begin()  # until it closes: the drain waits for it to be answered and closed
         try:
-            await _websocket_episode(ws, FourDVLAPolicy(model), stream, batcher, admission, config)
+            await ws.accept()
+            await ws.send_bytes(wire.pack(info))
+            recording = recorder and recorder.recording("websocket", adapter.views)
+            stream = Stream(adapter, recording, "websocket")
+            try:
+                episode = FourDVLAPolicy(model), stream, batcher, admission
+                await _websocket_episode(ws, *episode, config, requests.closing)
+            finally:
+                stream.close()
         finally:
-            stream.close()
+            requests.end()
 
     @app.post("/sessions")
     async def open_session():
@@ -179,6 +188,9 @@ def create_app(
     async def act(request: Request):
         try:
             body = await _read_body(request, config.max_message_bytes, config.body_timeout_s)
+        except (BodyTooLarge, TimeoutError) as exc:  # the rest of the body is never read
+            return _http_error(exc, close=True)
+        try:
             payload, observation = await admission(wire.from_json, body, adapter.http_observation)
             session = sessions.get(payload["session_id"]) if "session_id" in payload else None
             stream = streams.of(session.policy) if session is not None else Stream(adapter)
@@ -214,6 +226,9 @@ def _error_text(exc: BaseException) -> tuple[str, int]:
         return f"Unavailable: {exc}", 1013
     if isinstance(exc, TimeoutError):
         return f"TimeoutError: {exc}", 1011
+    if isinstance(exc, NonFiniteAction):  # the model's failure, not the request's: no traceback
+        log.error("a step was refused: %s", exc)
+        return f"NonFiniteAction: {exc}", 1011
     log.error("a request failed", exc_info=exc)
     return f"internal error ({type(exc).__name__}); see the server's log", 1011
 
@@ -228,14 +243,17 @@ HTTP_STATUS = [  # the first that matches; ValueError after its subclass BodyToo
 ]
 
 
-def _http_error(exc: Exception) -> Response:
+def _http_error(exc: Exception, close: bool = False) -> Response:
+    """The answer to a failed request; ``close``: close the connection with it (a body left
+    unread, which uvicorn would otherwise read to its end, however long)."""
     if isinstance(exc, ClientGone):
         return Response(status_code=499)  # nginx's "client closed request"; nobody reads it
     status = next((code for kind, code in HTTP_STATUS if isinstance(exc, kind)), 500)
+    headers = {"connection": "close"} if close else None
     if isinstance(exc, (UnknownSession, EvictedSession)):
         reply = {"error": str(exc), "evicted": isinstance(exc, EvictedSession)}
-        return JSONResponse(reply, status_code=status)
-    return JSONResponse({"error": _error_text(exc)[0]}, status_code=status)
+        return JSONResponse(reply, status_code=status, headers=headers)
+    return JSONResponse({"error": _error_text(exc)[0]}, status_code=status, headers=headers)
 
 
 async def _websocket_reply(message: dict, policy, stream, batcher: Batcher, admission) -> bytes:
@@ -250,23 +268,31 @@ async def _websocket_reply(message: dict, policy, stream, batcher: Batcher, admi
     return wire.pack(await stream.answer(policy, observation, batcher))
 
 
-async def _websocket_episode(ws: WebSocket, policy, stream, batcher: Batcher, admission, config):
+async def _websocket_episode(
+    ws: WebSocket, policy, stream, batcher: Batcher, admission, config, closing: asyncio.Event
+):
     """Answer one websocket connection's messages until it closes, falls silent for
-    ``ws_idle_s`` or sends something wrong. While a step runs the next message is already
-    awaited, so that a hang-up cancels the step (the session is gone with the connection)."""
+    ``ws_idle_s``, sends something wrong or the server drains (``closing``: 1013 once no
+    request is in flight). While a step runs the next message is already awaited, so that a
+    hang-up cancels the step (the session is gone with the connection)."""
     received: asyncio.Task | None = None
+    draining = asyncio.ensure_future(closing.wait())
     try:
         while True:
             if received is None:
                 received = asyncio.ensure_future(ws.receive())
-            try:
-                message = await asyncio.wait_for(asyncio.shield(received), config.ws_idle_s)
-            except TimeoutError:
-                await _close(ws, f"idle for {config.ws_idle_s:g} s", 1001)
+            await asyncio.wait(
+                {received, draining}, timeout=config.ws_idle_s, return_when=asyncio.FIRST_COMPLETED
+            )
+            if not received.done():  # a message that came as the drain began is answered first
+                if draining.done():
+                    await _close(ws, "the policy server is shutting down; retry later", 1013)
+                else:
+                    await _close(ws, f"idle for {config.ws_idle_s:g} s", 1001)
                 return
-            except Exception:  # noqa: BLE001 - the connection broke: nothing to answer
+            if received.exception() is not None:  # the connection broke: nothing to answer
                 return
-            received = None
+            message, received = received.result(), None
             if message["type"] == "websocket.disconnect":
                 return
             work = asyncio.ensure_future(
@@ -285,6 +311,7 @@ async def _websocket_episode(ws: WebSocket, policy, stream, batcher: Batcher, ad
     except WebSocketDisconnect:
         return
     finally:
+        draining.cancel()
         if received is not None:
             received.cancel()
 
@@ -350,8 +377,8 @@ def serve(
     recorder: Recorder | None = None,
     about: dict | None = None,
 ) -> None:
-    """Load the model with ``load_model()`` and serve it until SIGTERM (drained: the steps in
-    flight are answered within ``shutdown_grace_s``, new ones refused) or Ctrl-C (at once).
+    """Load the model with ``load_model()`` and serve it until SIGTERM (drained: the requests
+    in progress are answered within ``shutdown_grace_s``, new ones refused) or Ctrl-C (at once).
     ``make_adapter(model)`` gives the protocol (``create_app``'s ``adapter``).
 
     The main thread loads the model and then runs every forward pass and history encode
@@ -363,8 +390,8 @@ def serve(
     adapter = make_adapter(model) if make_adapter is not None else None
     executor = MainThreadExecutor()
     app = create_app(model, config, executor, adapter, recorder, about)
-    batcher = app.state.batcher
-    server = uvicorn.Server(uvicorn_config(app, config, timeout_graceful_shutdown=2))
+    batcher, requests = app.state.batcher, app.state.requests
+    server = uvicorn.Server(uvicorn_config(app, config, requests, timeout_graceful_shutdown=2))
 
     def run_transport():
         lower_priority(config.transport_nice)  # inherited by the threads the loop starts
@@ -372,13 +399,8 @@ def serve(
 
     http = threading.Thread(target=run_transport, name="fourdvla-http", daemon=True)
 
-    async def drain():
-        batcher.closing = True
-        try:
-            async with asyncio.timeout(config.shutdown_grace_s):
-                await batcher.idle()
-        except TimeoutError:
-            log.warning("%d requests still in flight after the grace period", batcher.in_flight)
+    async def drain_and_exit():
+        await drain(batcher, requests, config.shutdown_grace_s)
         server.should_exit = True
 
     def stop(*_):
@@ -388,7 +410,8 @@ def serve(
         else:
 
             def start_draining():
-                app.state.drain = loop.create_task(drain())  # held: the loop keeps weak refs
+                # Held: the loop keeps only a weak reference to a task.
+                app.state.drain = loop.create_task(drain_and_exit())
 
             loop.call_soon_threadsafe(start_draining)
 

@@ -4,11 +4,13 @@ API key, before any request reaches the application.
 - ``guarded_http``: uvicorn's h11 protocol with a cap on open connections (HTTP and websocket
   together; past it a connection is answered 503 and closed) and a deadline for the request
   head (slow-header connections and silent sockets are closed; uvicorn's own keep-alive timeout
-  covers the time between requests).
+  covers the time between requests); it counts each request in progress from its first byte,
+  for the drain (``fourdvla.serve.drain``).
 - ``Guard``: an ASGI middleware refusing (403 / websocket close 1008) a foreign ``Origin`` (a web
   page in a browser on the robot's computer), a ``Host`` other than loopback on a loopback
-  server (DNS rebinding), and a missing or wrong API key. ``/healthz`` and ``/readyz`` need no
-  key: they tell nothing but whether the server is up.
+  server (DNS rebinding), and a missing or wrong API key (401). ``/healthz`` and ``/readyz`` need
+  no key: they tell nothing but whether the server is up. A refused HTTP request's connection is
+  closed with the answer, so its body is never read.
 - ``uvicorn_config``: the uvicorn settings of a ``ServeConfig`` (TLS included).
 """
 
@@ -21,6 +23,7 @@ import uvicorn
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from fourdvla.serve.config import LOCAL_HOSTS, ServeConfig
+from fourdvla.serve.drain import Requests
 
 OPEN_PATHS = {"/healthz", "/readyz"}
 
@@ -34,11 +37,16 @@ def _raw_response(status: str, text: str) -> bytes:
     return head.encode() + body
 
 
-def guarded_http(max_connections: int, header_timeout_s: float) -> type[H11Protocol]:
-    """uvicorn's h11 protocol, capping open connections and the time to send a request head."""
+def guarded_http(
+    max_connections: int, header_timeout_s: float, requests: Requests | None = None
+) -> type[H11Protocol]:
+    """uvicorn's h11 protocol, capping open connections and the time to send a request head;
+    ``requests`` counts each request from its first byte until its response is complete (or
+    its connection closes, or becomes a websocket's)."""
 
     class GuardedH11Protocol(H11Protocol):
         def connection_made(self, transport) -> None:
+            self._counted = False
             super().connection_made(transport)
             self._head_timer = None
             # ``connections`` is the server's set of open HTTP and websocket connections,
@@ -60,9 +68,34 @@ def guarded_http(max_connections: int, header_timeout_s: float) -> type[H11Proto
                 self.transport.write(_raw_response("408 Request Timeout", "request head too slow"))
                 self.transport.close()
 
+        def data_received(self, data: bytes) -> None:
+            self._count()
+            super().data_received(data)
+
+        def _count(self) -> None:
+            if requests is not None and not self._counted:
+                self._counted = True
+                requests.begin()
+
+        def _uncount(self) -> None:
+            if self._counted:
+                self._counted = False
+                requests.end()
+
+        def on_response_complete(self) -> None:
+            self._uncount()
+            super().on_response_complete()  # may start a pipelined request received already
+            if self.cycle is not None and not self.cycle.response_complete:
+                self._count()
+
+        def handle_websocket_upgrade(self, event) -> None:
+            self._uncount()  # the websocket endpoint counts the connection from here on
+            super().handle_websocket_upgrade(event)
+
         def connection_lost(self, exc) -> None:
             if self._head_timer is not None:
                 self._head_timer.cancel()
+            self._uncount()
             super().connection_lost(exc)
 
     return GuardedH11Protocol
@@ -107,22 +140,22 @@ class Guard:
             return await send({"type": "websocket.close", "code": 1008, "reason": reason})
         status = 401 if "API key" in reason else 403
         body = json.dumps({"error": reason}).encode()
-        await send(
-            {
-                "type": "http.response.start",
-                "status": status,
-                "headers": [(b"content-type", b"application/json")],
-            }
-        )
+        # Closed with the refusal: kept open, the server would read and discard a body of any
+        # length the refused client chose to send.
+        headers = [(b"content-type", b"application/json"), (b"connection", b"close")]
+        await send({"type": "http.response.start", "status": status, "headers": headers})
         await send({"type": "http.response.body", "body": body})
 
 
-def uvicorn_config(app, config: ServeConfig, **overrides) -> uvicorn.Config:
-    """The uvicorn settings that enforce ``config``'s connection limits, timeouts and TLS."""
+def uvicorn_config(
+    app, config: ServeConfig, requests: Requests | None = None, **overrides
+) -> uvicorn.Config:
+    """The uvicorn settings that enforce ``config``'s connection limits, timeouts and TLS;
+    ``requests`` (the application's, ``create_app``) counts the HTTP requests in progress."""
     options = dict(
         host=config.host,
         port=config.port,
-        http=guarded_http(config.max_connections, config.header_timeout_s),
+        http=guarded_http(config.max_connections, config.header_timeout_s, requests),
         ws_max_size=config.max_message_bytes,
         ws_max_queue=4,  # frames buffered per connection: the protocol is request-reply
         timeout_keep_alive=5,
