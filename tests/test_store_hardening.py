@@ -4,14 +4,17 @@ reader never follows, allocates for or writes because of any of it."""
 
 import json
 import os
+import re
 import subprocess
 import sys
 
 import h5py
 import numpy as np
 import pytest
+from helpers import small_model
 from test_data import make_episode
 
+from fourdvla.data.dataset import EpisodeDataset
 from fourdvla.data.droid import read_raw_episode
 from fourdvla.data.droid_recordings import DroidError, depth_array, stereo_frames
 from fourdvla.data.episode import EpisodeError, EpisodeReader
@@ -244,3 +247,101 @@ def test_a_droid_serial_never_forms_a_path_outside_the_episode(tmp_path, serial)
             read()
     _raw_droid_episode(tmp_path / "plain", "21000001")
     assert read_raw_episode(tmp_path / "plain").serials["exterior_1"] == "21000001"
+
+
+def _replace(path, key: str, data) -> None:
+    """Put ``data`` in place of dataset ``key`` of an episode file (gzip for large arrays)."""
+    with h5py.File(path, "a") as f:
+        del f[key]
+        big = np.asarray(data).nbytes > 1 << 20
+        f.create_dataset(key, data=data, compression="gzip" if big else None)
+
+
+def _set(path, key: str, change) -> None:
+    with h5py.File(path, "a") as f:
+        values = f[key][:]
+        change(values)
+        f[key][...] = values
+
+
+def _nan_pose(values):
+    values[2, 0, 3] = np.nan
+
+
+def _zero_K(values):
+    values[:] = 0.0
+
+
+DAMAGE = {
+    "string actions": (
+        lambda p: _replace(p, "actions", np.full((6, 7), b"0.1", dtype="S3")),
+        r"actions: dtype \|S3, not floating point",
+    ),
+    "compound actions": (
+        lambda p: _replace(p, "actions", np.zeros((6, 7), dtype=[("a", "f4"), ("b", "f4")])),
+        r"actions: dtype .*, not floating point",
+    ),
+    "NaN cam_to_base": (
+        lambda p: _set(p, "cameras/agentview/cam_to_base", _nan_pose),
+        r"cameras/agentview/cam_to_base: must be finite",
+    ),
+    "all-zero K": (
+        lambda p: _set(p, "cameras/agentview/K", _zero_K),
+        r"cameras/agentview/K: not a pinhole",
+    ),
+    "oversized phi": (  # about 0.6 MB on disk, 4.8 GB in memory
+        lambda p: _replace(p, "cameras/agentview/phi", np.zeros((6, 200_000), np.float32)),
+        r"cameras/agentview/phi: shape \(6, 200000\), not rows of \(768,\)",
+    ),
+}
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_a_damaged_episode_is_skipped_with_its_reason(tmp_path, damage):
+    """Each passed the open-time check and failed mid-training (or gave NaN points)."""
+    store = EpisodeStore(tmp_path, create=True)
+    store.write("good", make_episode(steps=6, views=("agentview",)))
+    store.write("bad", make_episode(steps=6, seed=1, views=("agentview",)))
+    change, reason = DAMAGE[damage]
+    change(store.path("bad"))
+    with pytest.raises(EpisodeError, match=reason):
+        EpisodeStore(tmp_path).open("bad")
+    info = EpisodeStore(tmp_path).info()
+    assert info["episodes"] == 1 and info["steps"] == 6
+    assert re.search(reason, info["skipped"]["bad"])
+    model = small_model(views=("agentview",), window=5, num_frames=3)
+    dataset = EpisodeDataset(EpisodeStore(tmp_path), model.processor)
+    assert dataset.episodes == ["good"] and len(dataset) == 6
+    assert [name for name, _ in dataset.skipped] == ["bad"]
+    assert np.isfinite(dataset[5].current[0].points).all()  # the rest is usable
+
+
+def test_an_index_entry_is_checked_against_its_file(tmp_path):
+    store = EpisodeStore(tmp_path, create=True)
+    store.write("good", make_episode(steps=6, views=("agentview",)))
+    store.write("liar", make_episode(steps=6, seed=1, views=("agentview",)))
+    index = tmp_path / "index.jsonl"
+    entries = [json.loads(line) for line in index.read_text().splitlines()]
+    entries[1]["steps"] = 10**12  # a 6-step file
+    index.write_text("".join(json.dumps(e) + "\n" for e in entries))
+    store = EpisodeStore(tmp_path)
+    with pytest.raises(EpisodeError, match=r"index says 1000000000000 steps .* holds 6"):
+        store.open("liar")
+    info = store.info()
+    assert (info["episodes"], info["steps"]) == (1, 6) and "liar" in info["skipped"]
+    model = small_model(views=("agentview",), window=5, num_frames=3)
+    dataset = EpisodeDataset(store, model.processor)
+    assert len(dataset) == 6 and [name for name, _ in dataset.skipped] == ["liar"]
+
+
+def test_a_name_too_long_for_a_file_is_refused_not_an_os_error(tmp_path):
+    store = EpisodeStore(tmp_path, create=True)
+    store.write("good", make_episode())
+    long = "x" * 300
+    with pytest.raises(ValueError, match="not a valid episode name"):
+        store.write(long, make_episode())
+    entry = {"name": long, "steps": 10, "instruction": "x", "cameras": {}, "bytes": 1}
+    with open(tmp_path / "index.jsonl", "a") as f:
+        f.write(json.dumps(entry) + "\n")
+    with pytest.raises(EpisodeError, match=r"index\.jsonl:2: 'x+' is not a valid episode name"):
+        EpisodeStore(tmp_path)

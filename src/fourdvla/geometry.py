@@ -287,14 +287,15 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
 
 
 def rigidity_error(pose) -> float:
-    """How far a (4, 4) matrix is from a rigid transform: max |R^T R - I|, |det R - 1|, last row."""
+    """How far a (4, 4) matrix is from a rigid transform: max |R^T R - I|, |det R - 1|, last row;
+    for a stack (..., 4, 4), the largest over the stack (in one pass: an episode's poses)."""
     pose = np.asarray(pose, dtype=np.float64)
-    rotation = pose[:3, :3]
+    rotation = pose[..., :3, :3]
     return float(
         max(
-            np.abs(rotation.T @ rotation - np.eye(3)).max(),
-            abs(np.linalg.det(rotation) - 1.0),
-            np.abs(pose[3] - [0, 0, 0, 1]).max(),
+            np.abs(np.swapaxes(rotation, -1, -2) @ rotation - np.eye(3)).max(),
+            np.abs(np.linalg.det(rotation) - 1.0).max(),
+            np.abs(pose[..., 3, :] - [0, 0, 0, 1]).max(),
         )
     )
 

@@ -110,7 +110,7 @@ def validate_calibration(
         )
     _check_intrinsics_ranges(K, fields[0])
     pose = _finite(cam_to_base, fields[1], (*lead, 4, 4))
-    error = max(rigidity_error(p) for p in pose.reshape(-1, 4, 4))
+    error = rigidity_error(pose)
     if error > RIGID_TOLERANCE:
         raise ValueError(
             f"{fields[1]}: not a rigid transform (rotation not orthonormal with det +1, or last"

@@ -49,6 +49,8 @@ def _print_store(info: dict) -> None:
     )
     for camera, sizes in info["cameras"].items():
         print(f"  camera {camera}: " + ", ".join(f"{h}x{w}" for h, w in sizes))
+    for name, reason in info["skipped"].items():  # not counted above
+        print(f"  skipped {name}: {reason}")
     if "actions" in info:
         print(f"  {'action':<8} {'min':>9} {'q01':>9} {'q99':>9} {'max':>9}")
         a = info["actions"]

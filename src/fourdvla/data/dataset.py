@@ -142,7 +142,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         if missing:
             return f"no camera {missing}"
         try:
-            with EpisodeReader(self.store.path(name)) as reader:  # validates lengths and fields
+            with self.store.open(name) as reader:  # the file's checks, and the index's against it
                 metadata = reader.metadata
                 state = reader.proprio() if self.needs.proprio else None
         except EpisodeError as exc:

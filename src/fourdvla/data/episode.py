@@ -26,11 +26,12 @@ from fourdvla.data.hdf5_checks import (
 from fourdvla.durable import replace_file
 from fourdvla.geometry import ROTATION_FORMATS
 from fourdvla.observation import ACTION_DIM, validate_calibration
-from fourdvla.sampling import thumbnail_phi
+from fourdvla.sampling import THUMBNAIL_SIZE, thumbnail_phi
 
 EPISODE_FORMAT = "fourdvla.episode/1"
 DEPTH_UNITS_PER_METRE = 1000  # depth is stored as uint16 millimetres: error <= 0.5 mm
 DEPTH_MAX = np.iinfo(np.uint16).max / DEPTH_UNITS_PER_METRE  # 65.535 m; beyond = missing
+PHI_WIDTH = 3 * THUMBNAIL_SIZE**2  # thumbnail_phi's features per frame
 
 
 class EpisodeError(ValueError):
@@ -138,7 +139,12 @@ def decode_depth(stored: np.ndarray) -> np.ndarray:
 
 
 class EpisodeReader:
-    """Random access into one stored episode (the file stays open; one reader per process)."""
+    """Random access into one stored episode (the file stays open; one reader per process).
+
+    Opening it checks the whole file but its images: it holds its own data only, every array has
+    a row per step, the shape and plain dtype the format gives it, and the per-episode arrays
+    (actions, timestamps, state, K, cam_to_base) are finite and in the contract's ranges, so an
+    episode either fails here, with its reason, or never mid-training."""
 
     def __init__(self, path: str | Path):
         import h5py  # the sim, droid, rlds and train extras
@@ -163,16 +169,7 @@ class EpisodeReader:
         # From the file's own declarations: nothing is read before they agree.
         try:  # an episode from elsewhere may point outside itself or declare what it lacks
             check_self_contained(f)
-            steps = declared_shape(f, "actions", (ACTION_DIM,))[0]
-            declared_shape(f, "timestamps", (), steps)
-            if "proprio" in f:
-                declared_shape(f, "proprio", None, steps)
-            self.cameras = sorted(f["cameras"]) if hasattr(f.get("cameras"), "keys") else []
-            for name in self.cameras:
-                rgb = declared_shape(f, f"cameras/{name}/rgb", (None, None, 3), steps)
-                trailing = {"depth": rgb[1:3], "K": (3, 3), "cam_to_base": (4, 4), "phi": (None,)}
-                for key, shape in trailing.items():
-                    declared_shape(f, f"cameras/{name}/{key}", shape, steps)
+            self._check_declarations()
         except RefusedFile as exc:
             raise EpisodeError(f"{self.path}: refused: {exc}") from None
         if not self.cameras:
@@ -185,10 +182,52 @@ class EpisodeReader:
         if self.instruction is None or not isinstance(self.metadata, dict):
             raise EpisodeError(f"{self.path}: attribute instruction or metadata missing or bad")
         try:
-            self.actions = f["actions"][:]
-            self.timestamps = f["timestamps"][:]
+            self._read_checked()
         except OSError as exc:
             raise EpisodeError(f"{self.path}: truncated or incomplete ({exc})") from None
+
+    def _check_declarations(self) -> None:
+        """Every array's declared shape and dtype (RefusedFile), read from the file's headers:
+        the widths and types a reader allocates for and computes with."""
+        f = self._file
+        steps = declared_shape(f, "actions", (ACTION_DIM,), dtype="f")[0]
+        declared_shape(f, "timestamps", (), steps, dtype="fiu")
+        if "proprio" in f:
+            declared_shape(f, "proprio", (None,), steps, dtype="f")
+        self.cameras = sorted(f["cameras"]) if hasattr(f.get("cameras"), "keys") else []
+        for name in self.cameras:
+            rgb = declared_shape(f, f"cameras/{name}/rgb", (None, None, 3), steps, dtype="u1")
+            trailing = {
+                "depth": (rgb[1:3], "u2"),
+                "K": ((3, 3), "f"),
+                "cam_to_base": ((4, 4), "f"),
+                "phi": ((PHI_WIDTH,), "f"),  # a wider one would only inflate memory
+            }
+            for key, (shape, dtype) in trailing.items():
+                declared_shape(f, f"cameras/{name}/{key}", shape, steps, dtype)
+
+    def _read_checked(self) -> None:
+        """Read the per-episode arrays (actions, timestamps, calibration) and check their values
+        as ``Episode.validate`` does: finite, pinhole K, rigid poses in physical ranges. Images,
+        depth (integers) and phi (it only steers the history sampler) are read when asked."""
+        f = self._file
+        self.actions = f["actions"][:]
+        self.timestamps = f["timestamps"][:]
+        for key, values in (("actions", self.actions), ("timestamps", self.timestamps)):
+            if not np.isfinite(values).all():
+                raise EpisodeError(f"{self.path}: {key} must be finite")
+        if "proprio" in f and not np.isfinite(f["proprio"][:]).all():
+            raise EpisodeError(f"{self.path}: proprio must be finite")
+        self._calibration = {}
+        for name in self.cameras:
+            g = f[f"cameras/{name}"]
+            fields = (f"{self.path}: cameras/{name}/K", f"{self.path}: cameras/{name}/cam_to_base")
+            try:
+                self._calibration[name] = validate_calibration(
+                    g["K"][:], g["cam_to_base"][:], fields, len(self.actions)
+                )
+            except ValueError as exc:
+                raise EpisodeError(str(exc)) from None
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -196,11 +235,12 @@ class EpisodeReader:
     def frame(self, camera: str, t: int) -> dict[str, np.ndarray]:
         """Camera ``camera`` at step ``t`` in the observation contract's form."""
         g = self._file[f"cameras/{camera}"]
+        K, pose = self._calibration[camera]
         return {
             "rgb": g["rgb"][t],
             "depth": decode_depth(g["depth"][t]),
-            "K": g["K"][t],
-            "cam_to_base": g["cam_to_base"][t],
+            "K": K[t].copy(),
+            "cam_to_base": pose[t].copy(),
         }
 
     def phi(self, camera: str) -> np.ndarray:
@@ -221,11 +261,12 @@ class EpisodeReader:
         cams = {}
         for name in self.cameras:
             g = self._file[f"cameras/{name}"]
+            K, pose = self._calibration[name]
             cams[name] = {
                 "rgb": g["rgb"][:],
                 "depth": decode_depth(g["depth"][:]),
-                "K": g["K"][:],
-                "cam_to_base": g["cam_to_base"][:],
+                "K": K.copy(),
+                "cam_to_base": pose.copy(),
             }
         extras = {k: self._file[f"extras/{k}"][()] for k in self._file.get("extras", {})}
         return Episode(

@@ -100,16 +100,22 @@ def text_attribute(obj, key: str) -> str | None:
     return value.decode(errors="replace") if isinstance(value, bytes) else str(value)
 
 
-def declared_shape(file, key: str, row: tuple | None, rows: int | None = None) -> tuple:
+def declared_shape(
+    file, key: str, row: tuple | None, rows: int | None = None, dtype: str | None = None
+) -> tuple:
     """The declared shape of the dataset ``key``, without reading it; RefusedFile unless it is a
     dataset of ``rows`` rows (when given) of shape ``row`` (None entries: any size; None: any
-    shape)."""
+    shape) and, when ``dtype`` is given, of a plain dtype of that kind ("f": any float) or that
+    exact type ("u1"): no string, compound, enum or reference, whose values no reader expects."""
     try:
-        shape = getattr(file.get(key), "shape", None)  # groups and named types have none
+        dataset = file.get(key)
+        shape = getattr(dataset, "shape", None)  # groups and named types have none
     except (KeyError, TypeError, ValueError):  # a path through a dataset
         shape = None
     if not shape:
         raise RefusedFile(f"{key}: missing or not an array with a row per step")
+    if dtype is not None and not _plain(dataset.dtype, dtype):
+        raise RefusedFile(f"{key}: dtype {dataset.dtype}, not {_DTYPE_NAMES.get(dtype, dtype)}")
     if row is not None and (
         len(shape) != 1 + len(row)
         or any(want not in (None, got) for want, got in zip(row, shape[1:], strict=True))
@@ -118,3 +124,16 @@ def declared_shape(file, key: str, row: tuple | None, rows: int | None = None) -
     if rows is not None and shape[0] != rows:
         raise RefusedFile(f"{key}: {shape[0]} rows, actions have {rows}")
     return shape
+
+
+_DTYPE_NAMES = {"f": "floating point", "u1": "uint8", "u2": "uint16", "fiu": "numbers"}
+
+
+def _plain(found, wanted: str) -> bool:
+    """Whether numpy dtype ``found`` (a dataset's) is a plain one of ``wanted``: kinds ("fiu")
+    or one exact type ("u1")."""
+    if found.fields is not None or found.subdtype is not None or found.metadata:
+        return False  # compound, array-of or h5py's enum / string / reference special types
+    if len(wanted) == 2 and wanted[1].isdigit():
+        return found.kind == wanted[0] and found.itemsize == int(wanted[1])
+    return found.kind in wanted

@@ -28,15 +28,22 @@ STORE_FILE = "store.json"
 STATS_FILE = "action_stats.json"
 
 
+# A file name is at most 255 bytes on common file systems, and an episode's file while it is
+# written is ``<name>.h5.partial``: longer names are refused before any path is formed.
+MAX_NAME_BYTES = 200
+
+
 def valid_name(name) -> bool:
     """Whether ``name`` can name an episode: a file name in ``episodes/``, never a path (no
-    separator, no NUL) nor hidden (no leading dot, so neither ``.`` nor ``..``)."""
-    return (
-        isinstance(name, str)
-        and bool(name)
-        and not name.startswith(".")
-        and not any(c in name for c in "/\\\0")
-    )
+    separator, no NUL) nor hidden (no leading dot, so neither ``.`` nor ``..``), of at most
+    ``MAX_NAME_BYTES`` in UTF-8."""
+    if not isinstance(name, str) or not name or name.startswith("."):
+        return False
+    try:
+        size = len(name.encode())
+    except UnicodeEncodeError:  # a lone surrogate names no file
+        return False
+    return size <= MAX_NAME_BYTES and not any(c in name for c in "/\\\0")
 
 
 # What ``EpisodeStore._entry`` writes on each index line, and the types read back.
@@ -164,9 +171,32 @@ class EpisodeStore:
         self.index[name] = entry
 
     def open(self, name: str) -> EpisodeReader:
+        """A reader of episode ``name`` (KeyError if the store has none); EpisodeError when the
+        file fails its checks (``EpisodeReader``) or is not what the index says it is (steps,
+        cameras, image sizes): the index is only a summary of the files."""
         if name not in self.index:
             raise KeyError(f"{self.root}: no episode {name!r}")
-        return EpisodeReader(self.path(name))
+        reader = EpisodeReader(self.path(name))
+        entry = self.index[name]
+        found = {c: list(reader.image_size(c)) for c in reader.cameras}
+        if entry["steps"] != len(reader) or entry["cameras"] != found:
+            reader.close()
+            raise EpisodeError(
+                f"{self.path(name)}: the index says {entry['steps']} steps of cameras "
+                f"{entry['cameras']}, the file holds {len(reader)} of {found}"
+            )
+        return reader
+
+    def check(self, names: Sequence[str] | None = None) -> tuple[list[str], dict[str, str]]:
+        """Open each episode of ``names`` (default: all): (those that pass, {name: why not})."""
+        good, skipped = [], {}
+        for name in self.names() if names is None else names:
+            try:
+                with self.open(name):
+                    good.append(name)
+            except EpisodeError as exc:
+                skipped[name] = str(exc)
+        return good, skipped
 
     def __iter__(self) -> Iterator[Episode]:
         """Stream the episodes in name order, one in memory at a time."""
@@ -206,20 +236,24 @@ class EpisodeStore:
         return stats
 
     def info(self) -> dict:
-        """Summary: episodes, steps, cameras and resolutions, size on disk, action ranges."""
+        """Summary of the episodes that pass their checks (``open``): episodes, steps, cameras
+        and resolutions, size on disk, action ranges; ``skipped``: the others and why."""
+        good, skipped = self.check()
+        entries = [self.index[name] for name in good]
         cameras: dict[str, set] = {}
-        for entry in self.index.values():
+        for entry in entries:
             for cam, size in entry["cameras"].items():
                 cameras.setdefault(cam, set()).add(tuple(size))
         summary = {
             "root": str(self.root),
-            "episodes": len(self),
-            "steps": sum(e["steps"] for e in self.index.values()),
+            "episodes": len(entries),
+            "steps": sum(e["steps"] for e in entries),
             "cameras": {c: sorted(s) for c, s in sorted(cameras.items())},
-            "bytes": sum(e["bytes"] for e in self.index.values()),
+            "bytes": sum(e["bytes"] for e in entries),
+            "skipped": skipped,
         }
-        if len(self):
-            stats = self.action_statistics()
+        if entries:
+            stats = self.action_statistics(good)
             summary["actions"] = {
                 "min": stats.min,
                 "max": stats.max,
