@@ -1,9 +1,12 @@
 """Training output and store files survive a kill or a power cut: a torn metrics line does not
 block a resume, every rename is preceded by an fsync of what it renames and followed by one of
-the folder holding it, and the final model is replaced whole or not at all."""
+the folder holding it, and the final model is replaced whole or not at all. A resume verifies
+the checkpoint it resumes from, falls back to the newest complete one of the run, and never
+follows a path out of it."""
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +18,7 @@ from test_train import FAST
 from fourdvla.data.store import EpisodeStore
 from fourdvla.model import FourDVLA
 from fourdvla.train import get_recipe, train
+from fourdvla.train.resume import latest_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -157,3 +161,89 @@ def test_a_crash_while_saving_the_final_model_keeps_the_previous_one(store, tmp_
     train(recipe(4), store.root, out, progress=False)  # the next run replaces it whole
     assert FourDVLA.from_pretrained(out / "model").config.views == ("agentview",)
     assert not (out / ".tmp_model").exists() and not (out / ".model.old").exists()
+
+
+@pytest.fixture(scope="module")
+def finished(store, tmp_path_factory):
+    """A run of 6 steps, checkpointed at 3 and 6 (``latest`` names step 6); copy it to damage."""
+    out = tmp_path_factory.mktemp("finished") / "run"
+    train(recipe(6), store.root, out, progress=False)
+    return out
+
+
+def copy_run(finished: Path, to: Path) -> Path:
+    shutil.copytree(finished, to)
+    return to
+
+
+def _truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+DAMAGE = {
+    "truncated model.safetensors": (
+        lambda step: _truncate(step / "model.safetensors"),
+        "model.safetensors: truncated",
+    ),
+    "truncated model/model.safetensors": (
+        lambda step: _truncate(step / "model" / "model.safetensors"),
+        "model/model.safetensors: truncated",
+    ),
+    "truncated optimizer.bin": (
+        lambda step: _truncate(step / "optimizer.bin"),
+        "optimizer.bin: truncated or not a torch file",
+    ),
+    "empty trainer_state.json": (
+        lambda step: (step / "trainer_state.json").write_text(""),
+        "trainer_state.json: not a JSON record",
+    ),
+    "latest names a deleted folder": (shutil.rmtree, "missing"),
+}
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_a_damaged_latest_checkpoint_falls_back_to_the_previous_one(
+    finished, tmp_path, damage, caplog
+):
+    run = copy_run(finished, tmp_path / "run")
+    change, reason = DAMAGE[damage]
+    change(run / "checkpoints" / "step_0000006")
+    with caplog.at_level("WARNING", logger="fourdvla.train.resume"):
+        assert latest_checkpoint(run) == run / "checkpoints" / "step_0000003"
+    assert f"skipped checkpoint {run / 'checkpoints' / 'step_0000006'}: {reason}" in caplog.text
+
+
+def test_a_resume_past_a_damaged_checkpoint_and_a_torn_non_utf8_metrics_tail(
+    finished, store, tmp_path, caplog
+):
+    run = copy_run(finished, tmp_path / "run")
+    _truncate(run / "checkpoints" / "step_0000006" / "optimizer.bin")
+    lines = (run / "metrics.jsonl").read_bytes().splitlines()
+    torn = lines[4][:17] + "\u00b5".encode()[:1]  # cut inside a two-byte character
+    (run / "metrics.jsonl").write_bytes(b"\n".join(lines[:4]) + b"\n" + torn)
+    with caplog.at_level("WARNING"):
+        train(recipe(6), store.root, run, resume=True, progress=False)
+    assert "metrics.jsonl: skipped its torn last line (18 characters)" in caplog.text
+    assert [r["step"] for r in records(run)] == [1, 2, 3, 4, 5, 6]
+    np.testing.assert_allclose(
+        [r["loss"] for r in records(run)], [r["loss"] for r in records(finished)], rtol=1e-6
+    )
+
+
+def test_a_checkpoint_outside_the_run_is_never_resumed(finished, store, tmp_path, caplog):
+    other = copy_run(finished, tmp_path / "runA")
+    run = copy_run(finished, tmp_path / "runB")
+    checkpoints = run / "checkpoints"
+    (checkpoints / "latest").write_text("../../runA/checkpoints/step_0000006")
+    (checkpoints / "step_0000009").symlink_to(other / "checkpoints" / "step_0000006")
+    with caplog.at_level("WARNING", logger="fourdvla.train.resume"):
+        assert latest_checkpoint(run) == checkpoints / "step_0000006"  # its own newest
+    assert "names '../../runA/checkpoints/step_0000006', not a checkpoint of this run" in (
+        caplog.text
+    )
+    assert "step_0000009: leads outside the run's checkpoints/" in caplog.text
+    for step in ("step_0000003", "step_0000006"):
+        shutil.rmtree(checkpoints / step)
+    assert latest_checkpoint(run) is None
+    with pytest.raises(ValueError, match="has no complete checkpoint"):
+        train(recipe(6), store.root, run, resume=True, progress=False)

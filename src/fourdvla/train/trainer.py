@@ -21,7 +21,9 @@ place (``fourdvla.durable``), and ``latest`` is replaced the same way after that
 crash nor a power cut leaves a corrupt latest checkpoint or a part of a model. ``resume=True``
 restores the model, optimizer, scheduler and RNG states through ``accelerator.load_state`` and
 the position in the data (epoch and batch), so a resumed run's losses match an uninterrupted
-one's; a ``metrics.jsonl`` line the kill cut short is dropped, with a warning.
+one's; a ``metrics.jsonl`` line the kill cut short is dropped, with a warning. The checkpoint
+resumed from is verified first, and a damaged one skipped for the newest complete one of the
+run (``fourdvla.train.resume``).
 
 Under FSDP or DeepSpeed ZeRO-3 no process holds the whole model, so ``model/`` folders are
 written from the full state dict accelerate gathers (``export_model``), in the same layout as
@@ -56,10 +58,8 @@ from fourdvla.train.engine import (
     sharded_units,
 )
 from fourdvla.train.recipes import Recipe, recipe_changes
+from fourdvla.train.resume import CHECKPOINTS, LATEST, STATE_FILE, kept_metrics, latest_checkpoint
 
-CHECKPOINTS = "checkpoints"
-LATEST = "latest"
-STATE_FILE = "trainer_state.json"
 MACHINE_FILE = "machine.json"  # the machine and precision of the run's last (re)start
 
 log = logging.getLogger(__name__)
@@ -134,14 +134,6 @@ def check_recipe(out: str | Path, recipe: Recipe, allow_changed: bool = False) -
             f"out: {out} was trained with another recipe: {', '.join(changes)}; use another "
             "--out, or --resume --allow-changed-config to go on with the new recipe"
         )
-
-
-def latest_checkpoint(out: Path) -> Path | None:
-    pointer = out / CHECKPOINTS / LATEST
-    if not pointer.exists():
-        return None
-    path = out / CHECKPOINTS / pointer.read_text().strip()
-    return path if (path / STATE_FILE).exists() else None
 
 
 def _loader(recipe: Recipe, data, model: FourDVLA, accelerator, micro_batch: int):
@@ -278,20 +270,7 @@ class _Run:
         if not self.accelerator.is_main_process:
             return None
         path = self.out / "metrics.jsonl"
-        lines = path.read_text().splitlines() if path.exists() else []
-        kept = []
-        for number, line in enumerate(lines, start=1):
-            if not line:
-                continue
-            try:
-                if json.loads(line)["step"] <= self.step:
-                    kept.append(line)
-            except (ValueError, TypeError, KeyError):
-                if number < len(lines):  # only the last line can be cut by a kill
-                    raise ValueError(
-                        f"{path}:{number}: not a metrics record: {line[:80]!r}"
-                    ) from None
-                log.warning("%s: skipped its torn last line (%d characters)", path, len(line))
+        kept = kept_metrics(path, self.step)
         # Atomic: a crash while rewriting keeps the whole old file, not a part of it.
         write_atomic(path, "".join(line + "\n" for line in kept))
         return open(path, "a")
@@ -445,8 +424,8 @@ def train(
 
     out = Path(out)
     resume_from = latest_checkpoint(out) if resume else None
-    if resume and resume_from is None:
-        raise ValueError(f"resume: {out} has no complete checkpoint")
+    if resume and resume_from is None:  # the checkpoints skipped, and why, are logged
+        raise ValueError(f"resume: {out} has no complete checkpoint in {out / CHECKPOINTS}")
     if resume:
         check_recipe(out, recipe, allow_changed=allow_changed_config)
     accelerator = make_accelerator(recipe, out, wandb)
