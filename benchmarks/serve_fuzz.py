@@ -1,6 +1,6 @@
 """Policy server under attack, with a victim robot stepping throughout: does one client hurt
-another? Structure-aware fuzzing of both protocols (hypothesis) plus the attacks of issue 15,
-on loopback, bounded in count and time.
+another, or get anything but a refusal? Structure-aware fuzzing of both protocols (hypothesis)
+plus every attack the hardening tests make, on loopback, bounded in count and time.
 
 Phases, the victim (one ``PolicyClient``, its own episode) stepping in all of them:
 
@@ -8,18 +8,26 @@ Phases, the victim (one ``PolicyClient``, its own episode) stepping in all of th
 2. attack (``--seconds``): hostile input from several threads at once: hypothesis-built msgpack
    observations and json-numpy bodies (wrong dtypes, shapes, keys, nesting, instructions with
    special tokens), message and JSON bombs, long instructions, chunked and oversize bodies,
-   forged and huge session ids, session floods, foreign Origins and Hosts, slow headers, silent
-   sockets, connection floods up to the cap, clients hanging up mid-step, and another robot
-   stepping at 1 Hz with ``<IMG_CONTEXT>`` in its instruction (valid steps both, so paced: each
-   takes the model's time, which on a loaded 2-core machine is most of a second; the point is
-   that they break nothing);
+   bodies streamed after their refusal (403, 413), forged and huge session ids, session floods,
+   foreign Origins and Hosts, slow headers, silent sockets, connection floods up to the cap,
+   messages that are not maps, camera names that are not strings, lone-surrogate instructions,
+   anonymous observes and a session's observes hanging up at once, clients hanging up
+   mid-step, and, at 1 Hz (valid steps take the model's time, which on a loaded 2-core machine
+   is most of a second), another robot stepping with ``<IMG_CONTEXT>`` in its instruction and a
+   session sending geometry that overflows float32 (depth 3e38, translations 3e38 and 1e300,
+   fx = fy = 1e-300) between valid steps;
 3. flood (``--flood-seconds``): bursts of valid steps from many clients past the queue limit,
    apart, because valid work takes the model's time (backpressure refuses the excess, it
-   cannot make the admitted steps free).
+   cannot make the admitted steps free);
+4. shutdown: SIGTERM with websocket steps sent with it, idle websockets and an upload still
+   arriving after uvicorn's own 2 s.
 
 Reported: requests tried per attack, server crashes (the process died or ``/healthz`` failed),
-victim errors, the victim's p99 under attack against its quiet p99, and the server's peak RSS
-(VmHWM). The server is ``fourdvla serve`` (its defaults) in its own process, the tiny model.
+victim errors (a NaN action is one), the victim's p99 under attack against its quiet p99, the
+server's peak RSS (VmHWM), what hostile input got back (refused, a server failure: 1011 / 500,
+actions, NaN actions), the body bytes the server took after a refusal, and how each request in
+progress at SIGTERM ended (answered, refused 1013 / 503, dropped). The server is ``fourdvla
+serve`` (its defaults) in its own process, the tiny model.
 
     python benchmarks/serve_fuzz.py --out benchmarks/results/serve_fuzz.json
     python benchmarks/serve_fuzz.py --server-cpus 0 --harness-cpus 1   # attackers off its CPU
@@ -31,6 +39,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -39,6 +48,7 @@ import threading
 import time
 from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from pathlib import Path
 
 import httpx
@@ -71,6 +81,10 @@ class Attack:
         self.deadline = time.monotonic() + seconds
         self.tried: Counter = Counter()
         self.lock = threading.Lock()
+        # What hostile input got back: refused (1003 / 4xx), a server failure (1011 / 500: a
+        # bad request answered as the server's fault), actions (finite or not).
+        self.answers: Counter = Counter()
+        self.taken_after_refusal: list[int] = []  # body bytes the server took after refusing
 
     def running(self) -> bool:
         return time.monotonic() < self.deadline
@@ -78,6 +92,41 @@ class Attack:
     def count(self, name: str, n: int = 1) -> None:
         with self.lock:
             self.tried[name] += n
+
+    def tally(self, reply) -> None:
+        """Count one reply to hostile input (``_answer_kind``); None (cut) is not counted."""
+        if reply is not None:
+            with self.lock:
+                self.answers[_answer_kind(reply)] += 1
+
+
+def _answer_kind(reply) -> str:
+    """What a websocket reply (text: an error; bytes: msgpack) or an ``httpx.Response`` was:
+    refused (1003 / 1013 / 4xx / 503 / 504), a refused non-finite action, a server failure
+    (1011 / 500 for anything else: a bad request answered as the server's fault), or actions."""
+    if isinstance(reply, httpx.Response):
+        if reply.status_code == 200:
+            return _actions_kind(_quietly(lambda: json_numpy.loads(reply.content)))
+        text = reply.text
+        failed = reply.status_code >= 500 and reply.status_code not in (503, 504)
+    elif isinstance(reply, str):
+        text, failed = reply, reply.startswith("internal error")
+    else:
+        return _actions_kind(_quietly(lambda: msgpack.unpackb(reply)))
+    if "NonFiniteAction" in text:
+        return "non-finite action refused"
+    return "server failure" if failed else "refused"
+
+
+def _actions_kind(body) -> str:
+    """What a successful reply was: "NaN actions" unless all its actions are finite."""
+    if not isinstance(body, dict) or ("actions" not in body and b"actions" not in body):
+        return "answered (no actions)"
+    actions = body.get("actions", body.get(b"actions"))
+    if isinstance(actions, dict):  # msgpack-numpy, undecoded here
+        get = {k.decode() if isinstance(k, bytes) else k: v for k, v in actions.items()}
+        actions = np.frombuffer(get["data"], dtype=get["dtype"])
+    return "actions" if np.isfinite(np.asarray(actions, dtype=np.float64)).all() else "NaN actions"
 
 
 def _quietly(call):
@@ -137,7 +186,7 @@ def fuzz_websocket(attack: Attack, examples: int) -> None:
     def send(observation):
         if attack.running():
             attack.count("fuzz websocket (hypothesis msgpack)")
-            _quietly(lambda: _ws_send(attack, _pack(observation)))
+            attack.tally(_quietly(lambda: _ws_send(attack, _pack(observation))))
 
     send()
 
@@ -157,7 +206,9 @@ def fuzz_http(attack: Attack, examples: int) -> None:
                 body["session_id"] = session_id
             attack.count("fuzz /act (hypothesis json-numpy)")
             content = _quietly(lambda: json_numpy.dumps(body)) or json.dumps(str(body))
-            _quietly(lambda: httpx.post(attack.url + "/act", content=content, timeout=10))
+            attack.tally(
+                _quietly(lambda: httpx.post(attack.url + "/act", content=content, timeout=10))
+            )
 
     send()
 
@@ -267,6 +318,114 @@ def hangups_and_spoofer(attack: Attack, stream: list[dict]) -> None:
     robot.close()
 
 
+def _overflowing(stream: list[dict]) -> list[tuple[str, dict]]:
+    """Observations finite in float64 whose points overflow float32 (each was once answered
+    NaN actions and stayed in the history)."""
+    base = stream[0]
+    camera = base["cameras"]["agentview"]
+
+    def changed(**fields) -> dict:
+        return {**base, "cameras": {"agentview": {**camera, **fields}}}
+
+    far, farther, K = camera["cam_to_base"].copy(), camera["cam_to_base"].copy(), camera["K"].copy()
+    far[:3, 3], farther[:3, 3] = 3e38, 1e300
+    K[0, 0] = K[1, 1] = 1e-300
+    return [
+        ("depth 3e38", changed(depth=np.full_like(camera["depth"], 3e38))),
+        ("translation 3e38", changed(cam_to_base=far)),
+        ("translation 1e300", changed(cam_to_base=farther)),
+        ("fx = fy = 1e-300", changed(K=K)),
+    ]
+
+
+def geometry(attack: Attack, stream: list[dict]) -> None:
+    """Overflowing geometry on both protocols, then a valid step of the same HTTP session (its
+    actions must stay finite), at 1 Hz: the valid step takes the model's time."""
+    hostile = _overflowing(stream)
+    session = _quietly(lambda: httpx.post(attack.url + "/sessions").json()["session_id"])
+    i = 0
+    while attack.running() and session is not None:
+        tick = time.monotonic()
+        for name, observation in hostile:
+            attack.count(f"overflowing geometry: {name} (ws, http session)")
+            attack.tally(_quietly(lambda o=observation: _ws_send(attack, _pack(o))))
+            body = json_numpy.dumps({**observation, "session_id": session})
+            attack.tally(_quietly(lambda b=body: httpx.post(attack.url + "/act", content=b)))
+        attack.count("valid step of that session after them")
+        body = json_numpy.dumps({**stream[i % len(stream)], "session_id": session})
+        attack.tally(
+            _quietly(lambda b=body: httpx.post(attack.url + "/act", content=b, timeout=30))
+        )
+        i += 1
+        time.sleep(max(0.0, 1.0 - (time.monotonic() - tick)))
+
+
+def bad_requests(attack: Attack, stream: list[dict]) -> None:
+    """Requests once answered as server failures: a msgpack nil or a number for a message,
+    camera names that are not strings, an instruction with a lone surrogate."""
+    camera = stream[0]["cameras"]["agentview"]
+    named = _pack({"instruction": "pick", "cameras": {1: camera, "wrist": camera}})
+    surrogate = json_numpy.dumps({**stream[0], "instruction": "pick \ud800 up"})
+    while attack.running():
+        for name, send in (
+            ("msgpack nil message", lambda: _ws_send(attack, msgpack.packb(None))),
+            ("msgpack number message", lambda: _ws_send(attack, msgpack.packb(7))),
+            ("integer camera names", lambda: _ws_send(attack, named)),
+            ("lone-surrogate instruction", lambda: httpx.post(
+                attack.url + "/act", content=surrogate)),
+        ):  # fmt: skip
+            attack.count(name)
+            attack.tally(_quietly(send))
+        time.sleep(0.1)
+
+
+def _taken_after_refusal(attack: Attack, head: bytes, limit: int = 64 << 20) -> int:
+    """Send ``head``, read its refusal, then stream a body: the bytes the server took before it
+    closed the connection (``limit``: it never did)."""
+    with socket.create_connection(("127.0.0.1", attack.port), timeout=10) as sock:
+        sock.sendall(head)
+        sock.recv(4096)
+        sent, chunk = 0, b" " * (1 << 16)
+        try:
+            while sent < limit:
+                sock.sendall(chunk)
+                sent += len(chunk)
+        except OSError:
+            pass
+        return sent
+
+
+def refused_bodies(attack: Attack) -> None:
+    """Bodies streamed after their refusal (a foreign Origin's 403, a declared 1 GiB's 413)."""
+    start = "POST /act HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 1073741824\r\n"
+    heads = {
+        "403 (foreign Origin)": (start + "Origin: http://evil.example\r\n\r\n").encode(),
+        "413 (declared 1 GiB)": (start + "\r\n").encode(),
+    }
+    while attack.running():
+        for name, head in heads.items():
+            attack.count(f"body streamed after a {name}")
+            taken = _quietly(lambda h=head: _taken_after_refusal(attack, h))
+            if taken is not None:
+                with attack.lock:
+                    attack.taken_after_refusal.append(taken)
+        time.sleep(0.5)
+
+
+def observes(attack: Attack, stream: list[dict]) -> None:
+    """Anonymous observes (they keep the queue's rules) and a session's observes hanging up at
+    once, at 5 Hz."""
+    session = _quietly(lambda: httpx.post(attack.url + "/sessions").json()["session_id"])
+    anonymous = json_numpy.dumps({**stream[0], "observe": True})
+    mine = json_numpy.dumps({**stream[0], "observe": True, "session_id": session})
+    while attack.running():
+        attack.count("anonymous observe")
+        attack.tally(_quietly(lambda: httpx.post(attack.url + "/act", content=anonymous)))
+        attack.count("session observe, hung up at once")
+        _quietly(lambda: httpx.post(attack.url + "/act", content=mine, timeout=0.01))
+        time.sleep(0.2)
+
+
 def flood(attack: Attack, stream: list[dict], clients: int = 100) -> None:
     """Bursts of valid steps from ``clients`` HTTP clients at once, past the queue limit."""
     body = json_numpy.dumps(stream[0])
@@ -283,6 +442,59 @@ def flood(attack: Attack, stream: list[dict], clients: int = 100) -> None:
             attack.count("flood: valid steps", clients)
             attack.count("flood: refused 503", sum(1 for r in codes if r and r.status_code == 503))
             time.sleep(1.0)
+
+
+def shutdown(server: subprocess.Popen, port: int, stream: list[dict], steps: int = 3) -> dict:
+    """SIGTERM with requests in progress: ``steps`` websocket steps sent with the signal, as
+    many idle websockets, and an upload still arriving after uvicorn's own 2 s. Each request
+    must be answered or refused (1013 / 503), none dropped (1012, no reply, a bare 500)."""
+    from websockets.sync.client import connect
+
+    body = json_numpy.dumps(stream[0]).encode()
+    head = f"POST /act HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: {len(body)}\r\n\r\n"
+    outcomes: Counter = Counter()
+    with ExitStack() as stack:
+        upload = stack.enter_context(socket.create_connection(("127.0.0.1", port), timeout=60))
+        upload.sendall(head.encode() + body[: len(body) // 2])
+        uri = f"ws://127.0.0.1:{port}"
+        sockets = [stack.enter_context(connect(uri, open_timeout=10)) for _ in range(2 * steps)]
+        for ws in sockets:
+            ws.recv(timeout=10)  # the metadata
+        for ws in sockets[:steps]:
+            ws.send(_pack(stream[0]))
+        server.send_signal(signal.SIGTERM)
+        time.sleep(3)
+        upload.sendall(body[len(body) // 2 :])
+        status = (_quietly(lambda: upload.recv(65536)) or b"no reply").split(b"\r\n")[0]
+        outcomes[_http_outcome(status.decode(errors="replace"))] += 1
+        for i, ws in enumerate(sockets):
+            outcomes[_ws_outcome(ws, idle=i >= steps)] += 1
+    code = _quietly(lambda: server.wait(timeout=60))
+    return {"outcomes": dict(outcomes), "exit_code": code}
+
+
+def _http_outcome(status: str) -> str:
+    if status.startswith("HTTP/1.1 200"):
+        return "upload answered"
+    return (
+        "upload refused 503" if status.startswith("HTTP/1.1 503") else f"upload dropped ({status})"
+    )
+
+
+def _ws_outcome(ws, idle: bool) -> str:
+    """How a websocket ended: answered, refused (its text, then 1013) or dropped."""
+    from websockets.exceptions import ConnectionClosed
+
+    answered = False
+    try:
+        while True:
+            answered |= isinstance(ws.recv(timeout=60), bytes)
+    except ConnectionClosed as closed:
+        code = closed.rcvd.code if closed.rcvd is not None else None
+    except TimeoutError:
+        code = "no close"
+    what = "idle websocket" if idle else "step answered" if answered else "step"
+    return f"{what}, closed {code}" if idle or answered or code != 1013 else "step refused 1013"
 
 
 class Victim(threading.Thread):
@@ -307,7 +519,7 @@ class Victim(threading.Thread):
             tick = time.perf_counter()
             try:
                 reply = client.infer(self.stream[i % len(self.stream)])
-                assert reply["actions"].shape == (7,)
+                assert reply["actions"].shape == (7,) and np.isfinite(reply["actions"]).all()
                 latency = 1e3 * (time.perf_counter() - tick)
                 self.latencies.setdefault(self.phase, []).append(latency)
                 timing = reply["server_timing"]
@@ -421,6 +633,10 @@ def run(server: subprocess.Popen, port: int, stream: list[dict], args) -> dict:
         lambda: sessions_and_origins(attack),
         lambda: sockets(attack),
         lambda: hangups_and_spoofer(attack, stream),
+        lambda: geometry(attack, stream),
+        lambda: bad_requests(attack, stream),
+        lambda: refused_bodies(attack),
+        lambda: observes(attack, stream),
     ]
     with ThreadPoolExecutor(len(jobs)) as pool:
         list(pool.map(lambda job: job(), jobs))
@@ -436,6 +652,7 @@ def run(server: subprocess.Popen, port: int, stream: list[dict], args) -> dict:
     healthy = _quietly(lambda: httpx.get(f"http://127.0.0.1:{port}/healthz").text) == "OK"
     crashed = server.poll() is not None or not healthy
     hwm = rss_mb(server.pid, "VmHWM") if server.poll() is None else float("nan")
+    drained = shutdown(server, port, stream) if server.poll() is None else {}
     p99 = {k: float(np.percentile(v, 99)) for k, v in victim.latencies.items() if v}
     p50 = {k: float(np.percentile(v, 50)) for k, v in victim.latencies.items() if v}
     return {
@@ -459,6 +676,9 @@ def run(server: subprocess.Popen, port: int, stream: list[dict], args) -> dict:
         "attack_over_quiet_p99": p99.get("attack", np.nan) / p99["quiet"],
         "flood_over_quiet_p99": p99.get("flood", np.nan) / p99["quiet"],
         "server_rss_mb": {**rss, "peak sampled": max(peak), "VmHWM": hwm},
+        "hostile_answers": dict(attack.answers),
+        "body_bytes_taken_after_refusal_max": max(attack.taken_after_refusal, default=None),
+        "shutdown": drained,
     }
 
 
@@ -480,6 +700,9 @@ def print_report(r: dict) -> None:
     print(f"victim p99 under attack / quiet: {r['attack_over_quiet_p99']:.2f}x (goal <= 2x)")
     print(f"victim p99 under the valid-step flood / quiet: {r['flood_over_quiet_p99']:.2f}x")
     print("server RSS MB: " + ", ".join(f"{k} {v:.0f}" for k, v in r["server_rss_mb"].items()))
+    print(f"answers to hostile input: {r['hostile_answers']}")
+    print(f"body bytes taken after a refusal, at most: {r['body_bytes_taken_after_refusal_max']}")
+    print(f"SIGTERM with requests in progress: {r['shutdown']}")
 
 
 if __name__ == "__main__":

@@ -4,7 +4,8 @@
   msgpack metadata dict; each request is a msgpack observation (the project's contract, numpy
   arrays as in ``fourdvla.serve.wire``), each reply ``{"actions", "server_timing"}``; an error comes
   back as a text frame, then the connection closes (1003 a bad request, 1013 the server is busy
-  or shutting down, 1011 a timeout or a failure in the model). A request ``{"reset": True}``
+  or shutting down, 1011 a timeout or a failure in the model, a non-finite action among them:
+  ``NonFiniteAction``, logged, and the step undone). A request ``{"reset": True}``
   starts a new episode on that connection (a new connection is one too); an observation with
   ``"observe": True`` only joins the history (the steps that execute the rest of a predicted
   chunk) and is answered ``{"observed": True, "server_timing"}``. A connection that closes while
