@@ -148,7 +148,8 @@ def test_sigterm_answers_or_refuses_every_request_in_progress(model, stream, tmp
         ):
             upload.sendall(_head("Content-Type: application/json\r\n", len(body)))
             upload.sendall(body[: len(body) // 2])
-            idle.recv(), stepping.recv()  # the metadata
+            for ws in (idle, stepping):
+                ws.recv()  # the metadata
             stepping.send(wire.pack(stream[1]))
             process.send_signal(signal.SIGTERM)
             time.sleep(3)  # past uvicorn's graceful timeout, which the drain must not leave to
