@@ -1,7 +1,8 @@
 """What a run folder holds between two starts: ``recipe.json``, which a resumed run must match,
 and ``checkpoints/``: ``step_<n>/`` folders, each complete once its ``trainer_state.json`` is in
 it (the trainer writes it last, in a temporary folder renamed into place), ``latest`` naming the
-newest, and the recipe's ``keep_last`` retention."""
+newest, and the recipe's ``keep_last`` retention. Which checkpoint a resume takes, verified, is
+``train.resume``'s."""
 
 from __future__ import annotations
 
@@ -65,11 +66,3 @@ def prune_checkpoints(root: Path, step: int, keep: int) -> list[Path]:
         fsync_dir(root)
         log.info("deleted checkpoints %s (keep_last %d)", [p.name for p in deleted], keep)
     return deleted
-
-
-def latest_checkpoint(out: Path) -> Path | None:
-    pointer = out / CHECKPOINTS / LATEST
-    if not pointer.exists():
-        return None
-    path = out / CHECKPOINTS / pointer.read_text().strip()
-    return path if (path / STATE_FILE).exists() else None
