@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 from pathlib import Path
 
 from fourdvla.cli.args import backend
 from fourdvla.demo import DemoSettings, run_demo
 from fourdvla.experiments import registry
 from fourdvla.experiments.common import LABELS
+from fourdvla.experiments.probes import PROBES
 from fourdvla.jobs import session
 
 
@@ -92,4 +94,12 @@ def queue_command(args: argparse.Namespace) -> int:
                     backend=where,
                 )
             print(f"{experiment.name}: {'complete' if summary['complete'] else 'incomplete'}")
+    return 0
+
+
+def probe_command(args: argparse.Namespace) -> int:
+    """A probe of trained runs (``fourdvla.experiments.probes``), its options its own."""
+    if args.name not in PROBES:
+        raise ValueError(f"probe: unknown {args.name!r}; choose from {', '.join(PROBES)}")
+    importlib.import_module(f"fourdvla.experiments.probes.{args.name}").main(args.args)
     return 0

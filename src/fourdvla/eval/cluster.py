@@ -6,7 +6,9 @@ over the websocket, as ``eval --server`` does (``fourdvla.eval.remote``).
 
 The server binds its node's address with an API key made for the run, which reaches the workers
 in ``EvalSettings.api_key``; it names the checkpoint and its weights' sha256, so the report and
-the resume check see the same model as an evaluation in process.
+the resume check see the same model as an evaluation in process. It loads the model as the
+settings say (``dtype``; ``device`` "cuda" where Ray gave it a GPU). The batched path's own host
+(``fourdvla.eval.batched``) listens on one machine's socket, so on Ray this replaces it.
 """
 
 from __future__ import annotations
@@ -21,26 +23,27 @@ from dataclasses import replace
 
 import ray
 
-from fourdvla.eval.runner import EvalSettings, checkpoint_hash
+from fourdvla.eval.runner import EvalSettings, checkpoint_hash, dtype_name, load_model
 from fourdvla.jobs import Backend, session
-from fourdvla.model import FourDVLA
 
 START_S = 120.0  # loading a large checkpoint onto a GPU takes a while
 
 
 class PolicyServer:
-    """A Ray actor serving ``checkpoint`` on its node until it is killed; ``clients``: the
-    simulator workers, which the batch, queue and connection limits make room for."""
+    """A Ray actor serving ``settings.checkpoint`` on its node until it is killed; ``clients``:
+    the simulator workers, which the batch, queue and connection limits make room for."""
 
-    def __init__(self, checkpoint: str, api_key: str, clients: int, device: str):
+    def __init__(self, settings: EvalSettings, api_key: str, clients: int):
         import uvicorn  # the serve extra
 
         from fourdvla.serve.config import ServeConfig  # the serve extra
         from fourdvla.serve.server import create_app  # the serve extra: fastapi
         from fourdvla.serve.transport import uvicorn_config  # the serve extra
 
-        device = "cuda" if ray.get_gpu_ids() else device  # Ray set CUDA_VISIBLE_DEVICES
-        model = FourDVLA.from_pretrained(checkpoint, device=device)
+        if ray.get_gpu_ids():  # Ray set CUDA_VISIBLE_DEVICES to the GPUs it gave
+            settings = replace(settings, device="cuda")
+        model = load_model(settings)
+        self.model = {"device": str(model.device), "dtype": dtype_name(model.dtype)}
         host = ray.util.get_node_ip_address()
         config = ServeConfig(
             host=host,
@@ -50,6 +53,7 @@ class PolicyServer:
             max_queue=max(64, 2 * clients),
             max_connections=max(128, 2 * clients + 8),
         )
+        checkpoint = settings.checkpoint
         about = {"checkpoint": checkpoint, "checkpoint_sha256": checkpoint_hash(checkpoint)}
         app = create_app(model, config, about=about)
         self.server = uvicorn.Server(uvicorn_config(app, config, log_level="warning"))
@@ -61,8 +65,9 @@ class PolicyServer:
             time.sleep(0.05)
         self.uri = f"ws://{host}:{config.port}"
 
-    def address(self) -> str:
-        return self.uri
+    def address(self) -> tuple[str, dict]:
+        """Its websocket URI, and the device and dtype its model runs in."""
+        return self.uri, self.model
 
 
 def _free_port(host: str) -> int:
@@ -88,11 +93,19 @@ def served_on_ray(settings: EvalSettings, backend: Backend, workers: int):
         server = (
             ray.remote(PolicyServer)
             .options(num_cpus=backend.cpus, num_gpus=backend.model_gpus, max_restarts=0)
-            .remote(settings.checkpoint, key, clients, settings.device)
+            .remote(settings, key, clients)
         )
         try:
-            uri = ray.get(server.address.remote())
-            extra = {**settings.extra, "model_server": f"Ray, {backend.model_gpus:g} GPUs"}
-            yield replace(settings, server=uri, api_key=key, extra=extra)
+            uri, model = ray.get(server.address.remote())
+            placed = {"ray_actor_gpus": backend.model_gpus, **model}
+            yield replace(
+                settings,
+                server=uri,
+                api_key=key,
+                device="cpu",  # the server's own: the workers hold no model
+                dtype="auto",
+                batched=None,
+                extra={**settings.extra, "model_server": placed},
+            )
         finally:
             ray.kill(server)

@@ -126,11 +126,13 @@ def _run(jobs, settings: EvalSettings, config, workers: int, progress: bool, bac
     check_execute(settings.execute, config.chunk)
     with _placed(settings, backend, workers) as settings:
         tick = time.perf_counter()
-        records, worker_errors = run_jobs(jobs, settings, workers, progress, backend)
+        records, worker_errors, host = run_jobs(jobs, settings, workers, progress, backend)
         finished = {r["key"] for r in records}
         missing = [job.key for job in jobs if job.key not in finished]
-        elapsed = time.perf_counter() - tick
-        info = summarise(records, protocol(settings, jobs), elapsed, missing, worker_errors)
+        facts = protocol(settings, jobs)
+        if host is not None:
+            facts["model_host"] = host  # this run's batches (a resumed one's own)
+        info = summarise(records, facts, time.perf_counter() - tick, missing, worker_errors)
     write_atomic(Path(settings.out) / INFO_FILE, json.dumps(info, indent=2))
     return info
 

@@ -6,13 +6,15 @@ Output folder::
 
     out/
       recipe.json            the recipe as run (after overrides)
-      machine.json           the machine (CPU, threads, commit) and the precision it ran in
+      machine.json           the machine (CPU, threads, commit), the precision and the data it
+                             ran on (the last start's)
       metrics.jsonl          one line per optimizer step: loss terms, learning rate, samples/s
       checkpoints/step_<n>/  model/ (a from_pretrained folder with the action statistics),
                              accelerate's state (model, optimizer, scheduler, RNG; sharded
                              under FSDP, DeepSpeed's own files under DeepSpeed),
                              trainer_state.json
-      checkpoints/latest     the name of the newest complete checkpoint
+      checkpoints/latest     the name of the newest complete checkpoint (with the recipe's
+                             keep_last, only the newest keep_last checkpoints stay)
       model/                 the final model (from_pretrained folder)
       tensorboard/<project>/ TensorBoard logs (wandb as well, when asked)
 
@@ -21,7 +23,9 @@ place (``fourdvla.durable``), and ``latest`` is replaced the same way after that
 crash nor a power cut leaves a corrupt latest checkpoint or a part of a model. ``resume=True``
 restores the model, optimizer, scheduler and RNG states through ``accelerator.load_state`` and
 the position in the data (epoch and batch), so a resumed run's losses match an uninterrupted
-one's; a ``metrics.jsonl`` line the kill cut short is dropped, with a warning.
+one's; a ``metrics.jsonl`` line the kill cut short is dropped, with a warning. The checkpoint
+resumed from is verified first, and a damaged one skipped for the newest complete one of the
+run (``fourdvla.train.resume``).
 
 Under FSDP or DeepSpeed ZeRO-3 no process holds the whole model, so ``model/`` folders are
 written from the full state dict accelerate gathers (``export_model``), in the same layout as
@@ -40,13 +44,17 @@ from pathlib import Path
 
 import torch
 
-from fourdvla.data.dataset import EpisodeDataset
-from fourdvla.data.shards import ShardStream, is_sharded
-from fourdvla.data.store import EpisodeStore
 from fourdvla.durable import fsync_dir, replace_dir, write_atomic
 from fourdvla.hardware import machine_facts
 from fourdvla.model import FourDVLA
 from fourdvla.model.hub import resolve_checkpoint
+from fourdvla.train.checkpoints import (
+    CHECKPOINTS,
+    LATEST,
+    STATE_FILE,
+    check_recipe,
+    prune_checkpoints,
+)
 from fourdvla.train.engine import (
     configure_engine,
     enable_gradient_checkpointing,
@@ -55,11 +63,10 @@ from fourdvla.train.engine import (
     set_cpu_threads,
     sharded_units,
 )
-from fourdvla.train.recipes import Recipe, recipe_changes
+from fourdvla.train.loading import action_conventions, make_loader
+from fourdvla.train.recipes import Recipe
+from fourdvla.train.resume import kept_metrics, latest_checkpoint
 
-CHECKPOINTS = "checkpoints"
-LATEST = "latest"
-STATE_FILE = "trainer_state.json"
 MACHINE_FILE = "machine.json"  # the machine and precision of the run's last (re)start
 
 log = logging.getLogger(__name__)
@@ -108,98 +115,6 @@ def parameter_groups(model: FourDVLA, weight_decay: float) -> list[dict]:
         {"params": decay, "weight_decay": weight_decay},
         {"params": no_decay, "weight_decay": 0.0},
     ]
-
-
-def check_dataset(dataset: EpisodeDataset, model: FourDVLA) -> None:
-    """Fail before any work when the data cannot feed this model."""
-    if not dataset.episodes:
-        reasons = sorted({reason for _, reason in dataset.skipped}) or ["the store is empty"]
-        raise ValueError(
-            f"data: no usable episode for views {list(model.config.views)} in "
-            f"{dataset.store.root}: {'; '.join(reasons)}"
-        )
-
-
-def check_recipe(out: str | Path, recipe: Recipe, allow_changed: bool = False) -> None:
-    """Refuse a run folder trained (or being trained) with another recipe: resuming it would mix
-    two recipes in one model. ``allow_changed`` goes on with the new recipe, naming the changes."""
-    path = Path(out) / "recipe.json"
-    if not path.exists():
-        return
-    changes = recipe_changes(json.loads(path.read_text()), recipe)
-    if changes and allow_changed:
-        log.warning("out: %s goes on with a changed recipe: %s", out, ", ".join(changes))
-    elif changes:
-        raise ValueError(
-            f"out: {out} was trained with another recipe: {', '.join(changes)}; use another "
-            "--out, or --resume --allow-changed-config to go on with the new recipe"
-        )
-
-
-def latest_checkpoint(out: Path) -> Path | None:
-    pointer = out / CHECKPOINTS / LATEST
-    if not pointer.exists():
-        return None
-    path = out / CHECKPOINTS / pointer.read_text().strip()
-    return path if (path / STATE_FILE).exists() else None
-
-
-def _loader(recipe: Recipe, data, model: FourDVLA, accelerator, micro_batch: int):
-    """(dataset, loader, streaming) for an episode store or a sharded conversion."""
-    if is_sharded(data):
-        if recipe.view_pool or recipe.chaos() is not None:
-            raise ValueError("view_pool and chaos: read from an episode store, not shards")
-        # A sharded conversion (DROID): each process streams its own shards, so the loader is
-        # per process and is not handed to accelerate (which would read and split one stream).
-        dataset = ShardStream(
-            data,
-            model.processor,
-            normalization=recipe.normalization,
-            augment=recipe.augment,
-            rank=accelerator.process_index,
-            world_size=accelerator.num_processes,
-            seed=recipe.seed,
-            batch_size=micro_batch // accelerator.num_processes,
-        )
-        # The stream yields whole batches, so its length holds with any number of workers.
-        loader = torch.utils.data.DataLoader(
-            dataset, batch_size=None, num_workers=recipe.num_workers
-        )
-        return dataset, loader, True
-    dataset = EpisodeDataset(
-        EpisodeStore(data),
-        model.processor,
-        normalization=recipe.normalization,
-        augment=recipe.augment,
-        seed=recipe.seed,
-        view_pool=recipe.view_pool or None,
-        chaos=recipe.chaos(),
-    )
-    check_dataset(dataset, model)
-    loader = torch.utils.data.DataLoader(
-        dataset,
-        batch_size=micro_batch,
-        shuffle=True,
-        drop_last=True,
-        num_workers=recipe.num_workers,
-        collate_fn=dataset.collate,
-        # Not persistent: workers restart each epoch and so see the epoch's augmentation seed.
-    )
-    return dataset, loader, False
-
-
-def action_conventions(dataset) -> dict:
-    """What the model card states of the actions (``action_units``, ``action_rotation``): the
-    training episodes' own metadata, where every episode records the same value. A sharded
-    conversion's stream is not opened for it (the card then says they were not recorded)."""
-    if not isinstance(dataset, EpisodeDataset):
-        return {}
-    facts = {}
-    for key in ("action_units", "action_rotation"):
-        values = {dataset.metadata(name).get(key) for name in dataset.episodes}
-        if len(values) == 1 and None not in values:
-            facts[key] = values.pop()
-    return facts
 
 
 @dataclass
@@ -270,6 +185,8 @@ class _Run:
             fsync_dir(self.out)  # holds checkpoints/, created with the first one
             replace_dir(tmp, root / name)  # every file synced before the rename, the folder after
             write_atomic(root / LATEST, name)
+            if self.recipe.keep_last:
+                prune_checkpoints(root, self.step, self.recipe.keep_last)
         accelerator.wait_for_everyone()
 
     def open_metrics(self):
@@ -278,20 +195,7 @@ class _Run:
         if not self.accelerator.is_main_process:
             return None
         path = self.out / "metrics.jsonl"
-        lines = path.read_text().splitlines() if path.exists() else []
-        kept = []
-        for number, line in enumerate(lines, start=1):
-            if not line:
-                continue
-            try:
-                if json.loads(line)["step"] <= self.step:
-                    kept.append(line)
-            except (ValueError, TypeError, KeyError):
-                if number < len(lines):  # only the last line can be cut by a kill
-                    raise ValueError(
-                        f"{path}:{number}: not a metrics record: {line[:80]!r}"
-                    ) from None
-                log.warning("%s: skipped its torn last line (%d characters)", path, len(line))
+        kept = kept_metrics(path, self.step)
         # Atomic: a crash while rewriting keeps the whole old file, not a part of it.
         write_atomic(path, "".join(line + "\n" for line in kept))
         return open(path, "a")
@@ -380,7 +284,7 @@ def _prepare(recipe: Recipe, data, out: Path, accelerator) -> _Run:
     micro_batch = recipe.batch_size // recipe.grad_accumulation
     model = build_model(recipe)
     configure_engine(recipe, model, accelerator, micro_batch)
-    dataset, loader, streaming = _loader(recipe, data, model, accelerator, micro_batch)
+    dataset, loader, streaming = make_loader(recipe, data, model, accelerator, micro_batch)
     model.processor.normalizer = dataset.normalizer  # travels with every checkpoint
     if len(loader) == 0:
         raise ValueError(f"data: {len(dataset)} samples are fewer than one batch of {micro_batch}")
@@ -445,8 +349,8 @@ def train(
 
     out = Path(out)
     resume_from = latest_checkpoint(out) if resume else None
-    if resume and resume_from is None:
-        raise ValueError(f"resume: {out} has no complete checkpoint")
+    if resume and resume_from is None:  # the checkpoints skipped, and why, are logged
+        raise ValueError(f"resume: {out} has no complete checkpoint in {out / CHECKPOINTS}")
     if resume:
         check_recipe(out, recipe, allow_changed=allow_changed_config)
     accelerator = make_accelerator(recipe, out, wandb)
@@ -459,7 +363,7 @@ def train(
         out.mkdir(parents=True, exist_ok=True)
         (out / "recipe.json").write_text(json.dumps(recipe.to_dict(), indent=2))
         # What ran it: numerics differ across CPUs, and the precision may not be the recipe's.
-        facts = {**machine_facts(), "precision": accelerator.mixed_precision}
+        facts = {**machine_facts(), "precision": accelerator.mixed_precision, "data": str(data)}
         write_atomic(out / MACHINE_FILE, json.dumps(facts, indent=2) + "\n")
     accelerator.init_trackers(
         wandb_project,
