@@ -1,69 +1,12 @@
 """The job runner: work in spawned workers, dead workers, resource reuse, rows in job order."""
 
 import os
-import time
 from functools import partial
-from pathlib import Path
-from typing import ClassVar
 
 import pytest
+from job_work import Env, die_on, raise_on, two_rows, use_env, wait_for, where
 
 from fourdvla.jobs import Resources, row, run
-
-
-def where(job, resources):
-    return row("written", job=job, pid=os.getpid())
-
-
-def die_on(job, resources):
-    if job == "die":
-        os._exit(3)  # as a crash in the simulator's C code: no exception, no cleanup
-    return row("written", job=job)
-
-
-def raise_on(job, resources):
-    if job.startswith("raise"):
-        raise RuntimeError(f"boom on {job}")
-    return row("written", job=job)
-
-
-class Env:
-    """Counts its constructions and closes in this process."""
-
-    made = 0
-    closed: ClassVar[list[int]] = []
-
-    def __init__(self, key):
-        Env.made += 1
-        self.key, self.serial = key, Env.made
-
-    def close(self):
-        Env.closed.append(self.serial)
-
-
-def use_env(job, resources):
-    """Job "x" or "raise-x" uses the environment keyed "x"; "raise-..." then raises."""
-    key = job.removeprefix("raise-")
-    env = resources.get("env", key, lambda: Env(key))
-    if job.startswith("raise"):
-        raise RuntimeError("the simulator broke")
-    return row("written", job=job, serial=env.serial)
-
-
-def two_rows(job, resources):
-    yield row("written", job=job, part=0)
-    yield row("skipped", "the second half is refused", job=job, part=1)
-
-
-def wait_for(job, resources, folder):
-    """Job "first" returns only once job "second" has: the rows arrive in the other order."""
-    if job == "second":
-        (Path(folder) / "second").touch()
-    else:
-        deadline = time.time() + 60
-        while not (Path(folder) / "second").exists() and time.time() < deadline:
-            time.sleep(0.05)
-    return row("written", job=job)
 
 
 def test_work_runs_in_spawned_workers_and_rows_keep_job_order():

@@ -4,7 +4,6 @@ worker died, and leaves no Ray process behind."""
 
 import json
 import os
-import signal
 import subprocess
 import time
 from dataclasses import replace
@@ -16,8 +15,7 @@ import pytest
 ray = pytest.importorskip("ray", reason="needs the ray extra")
 
 from helpers import small_model
-from test_data import make_episode
-from test_jobs import raise_on, two_rows, use_env, where
+from job_work import Converter, Unpicklable, kill_once, raise_on, two_rows, use_env, where
 
 from fourdvla.cli import main
 from fourdvla.data.shards import plan_shards, read_manifest, run_sharded, verify
@@ -57,47 +55,6 @@ def cluster():
         while (left := started & set(descendants())) and time.time() < deadline:
             time.sleep(0.2)
         assert started and not left, f"Ray processes left behind: {sorted(left)}"
-
-
-def kill_once(job, resources, folder):
-    """Job "die-once" kills its own process the first time it runs, "die" every time: as the
-    OOM killer or a lost node would, with no exception and no cleanup."""
-    marker = Path(folder) / job
-    if job == "die" or (job == "die-once" and not marker.exists()):
-        marker.touch()
-        os.kill(os.getpid(), signal.SIGKILL)
-    return {"status": "written", "reason": None, "job": job}
-
-
-class Unpicklable:
-    """Work that cannot be rebuilt in a worker (as on a node without the package)."""
-
-    def __reduce__(self):
-        return (_refuse, ())
-
-
-def _refuse():
-    raise ImportError("no module named fourdvla on this node")
-
-
-class Converter:
-    """A small episode per source, the same for the same source in any process; the first
-    time it meets ``kill_at`` it kills its own process instead (a node lost mid-shard)."""
-
-    def __init__(self, folder, kill_at=None):
-        self.folder, self.kill_at = str(folder), kill_at
-
-    def name(self, source):
-        return source
-
-    def __call__(self, source):
-        marker = Path(self.folder) / f"killed-{source}"
-        if source == self.kill_at and not marker.exists():
-            marker.touch()
-            os.kill(os.getpid(), signal.SIGKILL)
-        if source == "bad":
-            raise ValueError("a reason")
-        return make_episode(steps=4, seed=ord(source[0]), views=("agentview",)), {}
 
 
 def describe(job):
@@ -253,7 +210,7 @@ def test_an_evaluation_on_ray_gives_the_local_pools_episodes(cluster, checkpoint
 @pytest.mark.slow  # two demo files re-rendered by the simulator, here and on Ray
 def test_libero_demos_rerendered_on_ray_as_by_the_local_pool(cluster, tmp_path):
     pytest.importorskip("libero.libero", reason="needs the sim extra")
-    from test_libero_render import short_demo, write_libero_file
+    from libero_demos import short_demo, write_libero_file
 
     demo = tmp_path / "pick_up_the_black_bowl_demo.hdf5"
     write_libero_file(demo, "libero_spatial", 0, [(3, short_demo(0)), (5, short_demo(1))])
