@@ -191,8 +191,10 @@ def test_an_evaluation_on_ray_gives_the_local_pools_episodes(cluster, checkpoint
     assert all(info["overall"]["complete"] for info in (local, on_ray, served))
     sha = local["protocol"]["checkpoint_sha256"]
     assert on_ray["protocol"]["checkpoint_sha256"] == served["protocol"]["checkpoint_sha256"] == sha
-    assert served["protocol"]["model_server"] == "Ray, 0 GPUs"
-    assert served["protocol"]["server"].startswith("ws://")
+    protocol = served["protocol"]
+    assert protocol["model_server"] == {"ray_actor_gpus": 0, "device": "cpu", "dtype": "float32"}
+    assert protocol["inference"] == "server" and protocol["server"].startswith("ws://")
+    assert on_ray["protocol"]["inference"] == local["protocol"]["inference"] == "per-worker"
     # The video of each task landed whole, under its name; the token files are gone.
     [video] = on_ray["overall"]["video_paths"]
     assert Path(video).stat().st_size > 0
@@ -224,3 +226,12 @@ def test_libero_demos_rerendered_on_ray_as_by_the_local_pool(cluster, tmp_path):
         for name in ("local", "ray")
     ]
     assert reports[0] == reports[1] and reports[0]["written"] == 2
+
+
+def test_the_batched_path_is_refused_on_ray(tmp_path):
+    """Its model host listens on one machine's socket: on Ray the model is served by an actor."""
+    from fourdvla.eval.runner import EvalSettings, run_jobs
+
+    settings = EvalSettings(tmp_path / "ckpt", tmp_path / "eval", device="cuda")
+    with pytest.raises(ValueError, match=r"serve the model from an actor instead \(model_gpus"):
+        run_jobs([], settings, backend=RAY)
