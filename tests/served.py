@@ -7,8 +7,10 @@ import time
 
 import httpx
 import json_numpy
+import numpy as np
 import uvicorn
 
+from fourdvla.serve.batcher import model_thread
 from fourdvla.serve.config import ServeConfig
 from fourdvla.serve.server import create_app
 from fourdvla.serve.transport import uvicorn_config
@@ -61,3 +63,23 @@ class Served:
         reply = httpx.post(self.url + "/sessions")
         assert reply.status_code == 200, reply.text
         return reply.json()["session_id"]
+
+
+class Gate:
+    """Holds the model thread (a stuck GPU, say) until ``open``."""
+
+    def __init__(self):
+        self.executor = model_thread()
+        self._event = threading.Event()
+
+    def close(self):
+        self._event.clear()
+        self.executor.submit(self._event.wait)
+
+    def open(self):
+        self._event.set()
+
+
+def actions(reply: httpx.Response) -> np.ndarray:
+    assert reply.status_code == 200, reply.text
+    return json_numpy.loads(reply.content)["actions"]

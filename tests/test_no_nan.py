@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 import torch
 from helpers import small_model
-from served import Served
-from test_serve_hardening import actions
+from served import Served, actions
 
 from fourdvla.client import PolicyClient
 from fourdvla.observation import validate_observation

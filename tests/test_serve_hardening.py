@@ -19,29 +19,14 @@ import msgpack
 import numpy as np
 import pytest
 from helpers import small_model
-from served import Served, free_port
+from served import Gate, Served, actions, free_port
 
 from fourdvla.client import PolicyClient
 from fourdvla.model.tokenizer import IM_END, IM_START
 from fourdvla.policy import FourDVLAPolicy
 from fourdvla.serve import wire
-from fourdvla.serve.batcher import Batcher, model_thread
+from fourdvla.serve.batcher import Batcher
 from fourdvla.serve.config import ServeConfig, read_api_key
-
-
-class Gate:
-    """Holds the model thread (a stuck GPU, say) until ``open``."""
-
-    def __init__(self):
-        self.executor = model_thread()
-        self._event = threading.Event()
-
-    def close(self):
-        self._event.clear()
-        self.executor.submit(self._event.wait)
-
-    def open(self):
-        self._event.set()
 
 
 @pytest.fixture(scope="module")
@@ -62,11 +47,6 @@ def expected(model, stream):
     """The in-process actions of the stream, one episode."""
     policy = FourDVLAPolicy(model)
     return [policy.step(o) for o in stream]
-
-
-def actions(reply: httpx.Response) -> np.ndarray:
-    assert reply.status_code == 200, reply.text
-    return json_numpy.loads(reply.content)["actions"]
 
 
 # 1. One client breaks other robots' steps.

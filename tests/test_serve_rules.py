@@ -16,8 +16,7 @@ import msgpack
 import numpy as np
 import pytest
 from helpers import small_model
-from served import Served, free_port
-from test_serve_hardening import Gate, actions
+from served import Gate, Served, actions, free_port
 
 from fourdvla.client import PolicyClient
 from fourdvla.policy import FourDVLAPolicy
