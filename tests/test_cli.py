@@ -1,12 +1,16 @@
-import argparse
+import dataclasses
 import importlib
 import json
+import re
 import shutil
 import subprocess
 import sys
+import typing
 from pathlib import Path
 
-from fourdvla.cli import build_parser, main
+import pytest
+
+from fourdvla.cli import COMMANDS, main
 
 
 def test_smoke_run_prints_actions_and_timings(tmp_path, capsys):
@@ -68,31 +72,82 @@ def test_console_entry_point_is_installed():
     assert result.returncode == 0 and "smoke" in result.stdout
 
 
-def handlers(parser: argparse.ArgumentParser):
-    """Every (command, handler) pair under ``parser``, subcommands included."""
-    for action in parser._actions:
-        if isinstance(action, argparse._SubParsersAction):
-            for name, sub in action.choices.items():
-                if sub.get_default("handler"):
-                    yield name, sub.get_default("handler")
-                yield from handlers(sub)
-
-
-def test_every_command_names_a_handler_that_exists():
-    found = dict(handlers(build_parser()))
-    assert len(found) == 16
-    for command, handler in found.items():
-        module, _, function = handler.partition(":")
-        run = getattr(importlib.import_module(f"fourdvla.cli.{module}"), function, None)
-        assert callable(run), f"{command}: no handler {handler}"
+def test_every_command_names_a_handler_and_options_that_exist():
+    assert len(COMMANDS) == 17
+    for command in COMMANDS:
+        module, _, function = command.handler.partition(":")
+        imported = importlib.import_module(f"fourdvla.cli.{module}")
+        assert callable(getattr(imported, function, None)), f"{command.words}: no handler"
+        if command.options:
+            assert dataclasses.is_dataclass(getattr(imported, command.options, None))
 
 
 def test_help_does_not_wait_for_torch():
     # The handlers' modules (and with them the library and torch) load only when a command runs.
-    check = "import sys; from fourdvla.cli import build_parser; build_parser().format_help(); "
+    check = "import sys; from fourdvla.cli import main; main(['--help']); "
     check += "assert 'torch' not in sys.modules, 'torch imported'"
     result = subprocess.run([sys.executable, "-c", check], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
+    assert "eval libero" in result.stdout and "experiment" in result.stdout
+
+
+def test_every_flag_has_help_text_and_shows_its_default(capsys, monkeypatch):
+    """What tyro prints for each command's options: every flag described, every default shown."""
+    monkeypatch.setenv("COLUMNS", "400")  # one line per flag
+    for command in COMMANDS:
+        if not command.options:
+            continue
+        with pytest.raises(SystemExit):
+            main([*command.words, "--help"])
+        shown = capsys.readouterr().out
+        module = importlib.import_module(f"fourdvla.cli.{command.handler.partition(':')[0]}")
+        options = getattr(module, command.options)
+        for field in _flags(options):
+            line = _entry(shown, field)
+            assert line is not None, f"{command.words}: --{field} missing from --help"
+            described = re.sub(
+                r"--[\w-]+|\{[^}]*\}|[A-Z]{3,}|\((default|required)[^)]*\)|[│╭╮╰╯─]", "", line
+            )
+            assert len(described.split()) >= 2, f"{command.words}: --{field} has no help"
+            assert "(default" in line or "(required)" in line, f"--{field} shows no default"
+
+
+def _entry(shown: str, field: str) -> str | None:
+    """A flag's entry in tyro's help: its line and the description lines under it."""
+    lines = shown.splitlines()
+    start = next((i for i, li in enumerate(lines) if re.match(rf"^[│\s]*--{field}[\s,]", li)), None)
+    if start is None:
+        return None
+    entry = [lines[start]]
+    for li in lines[start + 1 :]:
+        if re.match(r"^[│\s]*(--|-h)", li) or not li.strip("│ ") or li.startswith("╰"):
+            break
+        entry.append(li)
+    return " ".join(entry)
+
+
+def _flags(options) -> list[str]:
+    """The dashed flag names of a dataclass's fields (a nested dataclass's fields flattened)."""
+    names = []
+    for field in dataclasses.fields(options):
+        if dataclasses.is_dataclass(field.type if not isinstance(field.type, str) else None):
+            continue
+        kind = typing.get_type_hints(options, include_extras=True)[field.name]
+        if "Positional" in repr(kind):
+            continue
+        if dataclasses.is_dataclass(typing.get_args(kind)[0] if typing.get_args(kind) else kind):
+            names += _flags(typing.get_args(kind)[0])
+            continue
+        names.append(field.name.replace("_", "-"))
+    return names
+
+
+def test_the_version_and_unknown_commands(capsys):
+    assert main(["--version"]) == 0 and capsys.readouterr().out.startswith("fourdvla ")
+    assert main(["evaluate"]) == 2
+    assert "unknown command 'evaluate'" in capsys.readouterr().err
+    assert main(["eval"]) == 2
+    assert "eval: choose one of libero, mvbench" in capsys.readouterr().err
 
 
 def test_the_registry_drives_the_experiment_command(tmp_path, monkeypatch, capsys):

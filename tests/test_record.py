@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
-from fourdvla.cli import build_parser
+from fourdvla.cli import COMMANDS, parse_options
 from fourdvla.cli.sim import record_jobs, record_summary
 from fourdvla.data.libero import RecordJob, record, record_all
 from fourdvla.data.store import EpisodeStore
@@ -14,9 +14,10 @@ from fourdvla.jobs import row
 
 
 def test_keep_failed_reaches_every_job(tmp_path):
-    argv = ["sim", "record", "--tasks", "0", "--init-states", "0-1", "--out", str(tmp_path)]
-    assert not any(job.keep_failed for job in record_jobs(build_parser().parse_args(argv)))
-    jobs = record_jobs(build_parser().parse_args([*argv, "--keep-failed"]))
+    command = next(c for c in COMMANDS if c.words == ("sim", "record"))
+    argv = ["--tasks", "0", "--init-states", "0-1", "--out", str(tmp_path)]
+    assert not any(job.keep_failed for job in record_jobs(parse_options(command, argv)))
+    jobs = record_jobs(parse_options(command, [*argv, "--keep-failed"]))
     assert len(jobs) == 2 and all(job.keep_failed for job in jobs)
 
 

@@ -446,7 +446,7 @@ def test_sigterm_answers_the_steps_in_flight(model, stream, expected, tmp_path):
     model.save_pretrained(tmp_path / "ckpt")
     port = free_port()
     command = [sys.executable, "-m", "fourdvla.cli", "serve", str(tmp_path / "ckpt")]
-    grace = ("--shutdown-grace", "60")
+    grace = ("--shutdown-grace-s", "60")
     process = subprocess.Popen(
         [*command, "--port", str(port), "--max-wait-ms", "1500", "--max-batch", "4", *grace],
         stdout=subprocess.DEVNULL,
@@ -495,13 +495,14 @@ def test_no_api_documentation_and_no_key_in_sight(model, tmp_path, monkeypatch):
         for path in ("/docs", "/redoc", "/openapi.json"):
             assert httpx.get(served.url + path).status_code == 404
     assert "s3cret" not in repr(ServeConfig(api_key="s3cret"))
-    from fourdvla.cli.parser import build_parser
+    from fourdvla.cli import COMMANDS, parse_options
 
+    serve = next(c for c in COMMANDS if c.words == ("serve",))
     with pytest.raises(SystemExit):  # a key on the command line shows in ps
-        build_parser().parse_args(["serve", "ckpt", "--api-key", "s3cret"])
+        parse_options(serve, ["ckpt", "--api-key", "s3cret"])
     key_file = tmp_path / "key"
     key_file.write_text("s3cret\n")
-    args = build_parser().parse_args(["serve", "ckpt", "--api-key-file", str(key_file)])
+    args = parse_options(serve, ["ckpt", "--api-key-file", str(key_file)])
     assert read_api_key(args.api_key_file) == "s3cret"
     monkeypatch.setenv("FOURDVLA_API_KEY", "from-env")
     assert read_api_key(None) == "from-env"

@@ -130,7 +130,7 @@ def test_sigterm_answers_or_refuses_every_request_in_progress(model, stream, tmp
     port = free_port()
     command = [sys.executable, "-m", "fourdvla.cli", "serve", str(tmp_path / "ckpt")]
     process = subprocess.Popen(
-        [*command, "--port", str(port), "--shutdown-grace", "60"],
+        [*command, "--port", str(port), "--shutdown-grace-s", "60"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
-import argparse
+from typing import Literal
 
 from fourdvla.sim.cameras import TEST_AZIMUTHS, TRAIN_AZIMUTHS
 from fourdvla.sim.env import RENDER_MODES
+
+# fourdvla.sim.env.RENDER_MODES' names, as the options' type (a test keeps the two equal).
+RenderName = Literal["libero", "no-msaa", "fast"]
 
 RIG_VIEWS = {
     "none": (),
@@ -46,7 +49,7 @@ def rig_azimuths(text: str) -> tuple[int, ...]:
     return tuple(RIG_VIEWS[text]) if text in RIG_VIEWS else tuple(parse_indices(text))
 
 
-def recording(args: argparse.Namespace) -> dict:
+def recording(args) -> dict:
     """The options ``sim record`` and ``data libero-render`` share: what to render, how large,
     and whether to keep episodes that fail the task."""
     return {

@@ -3,17 +3,43 @@ scene's file for openpi's harness."""
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass
 from pathlib import Path
+
+import tyro
 
 from fourdvla.calibration import load_calibration, parse_calibration
 from fourdvla.calibration_check import check_calibration, libero_cell, open_episode
 
 
-def check_command(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class CheckOptions:
+    episode_or_store: tyro.conf.Positional[str]
+    """An episode .h5 file, or an episode store."""
+    cameras: str
+    """The calibration file (YAML or JSON: docs/serving.md)."""
+    episode: str = ""
+    """Which episode of a store (default: the first)."""
+    out: str = ""
+    """Where the overlays, video, cloud and report go (default outputs/calib_check/<episode>)."""
+
+
+@dataclass(frozen=True)
+class LiberoCamerasOptions:
+    suite: str = "libero_spatial"
+    """The LIBERO suite whose scene is calibrated."""
+    task: int = 0
+    """Task index in the suite."""
+    size: int = 256
+    """The harness's render size, pixels."""
+    out: str = "libero_cams.yaml"
+    """The calibration file to write."""
+
+
+def check_command(args: CheckOptions) -> int:
     """Project the end effector into every calibrated camera of an episode; print the errors."""
     calibration = load_calibration(args.cameras)
-    with open_episode(args.episode_or_store, args.episode) as reader:
+    with open_episode(args.episode_or_store, args.episode or None) as reader:
         out = Path(args.out) if args.out else Path("outputs/calib_check") / reader.path.stem
         report = check_calibration(calibration, reader, out)
     truth = (
@@ -38,7 +64,7 @@ def check_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def libero_command(args: argparse.Namespace) -> int:
+def libero_command(args: LiberoCamerasOptions) -> int:
     """Write a LIBERO scene's calibration file for ``serve --adapter openpi-libero``."""
     import yaml  # the serve extra
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 import importlib
+from dataclasses import dataclass
 from pathlib import Path
+
+import tyro
 
 from fourdvla.demo import DemoSettings, run_demo
 from fourdvla.experiments import registry
@@ -12,7 +14,40 @@ from fourdvla.experiments.common import LABELS
 from fourdvla.experiments.probes import PROBES
 
 
-def demo_command(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class DemoOptions:
+    quick: bool = False
+    """A smoke run of a few minutes, into its own folder."""
+    out: str = ""
+    """Where the demo writes (default outputs/demo, or outputs/demo-quick with --quick)."""
+    workers: int = 2
+    """Simulator processes."""
+
+
+@dataclass(frozen=True)
+class ExperimentOptions:
+    name: tyro.conf.Positional[str]
+    """An experiment (`fourdvla experiment list` names them), `list`, or `queue` (every
+    experiment the driver runs, seed by seed, finished runs skipped)."""
+    out: str = ""
+    """Recordings, runs and evaluations (default: the experiment's folder under
+    outputs/experiments)."""
+    results: str = ""
+    """One JSON per finished run, then the summary, table and plots (default results/<name>)."""
+    workers: int = 2
+    """Simulator processes."""
+    quick: bool = False
+    """The smoke run of a few minutes, into folders of its own."""
+    ablate: bool = False
+    """Also test each model without its input under study (3d: the spatial embedding;
+    history: the history frames): is that input used at all?"""
+    seeds: str = ""
+    """Comma-separated: run only these of the protocol's seeds now (default: all)."""
+    report: bool = False
+    """Summarise the finished runs only; run nothing."""
+
+
+def demo_command(args: DemoOptions) -> int:
     """Scripted demonstrations -> train the tiny 4D-VLA with and without its spatial tokens ->
     closed-loop success of both from the six MV-Bench training views, on this CPU."""
     changes = {"workers": args.workers, **({"out": args.out} if args.out else {})}
@@ -38,7 +73,7 @@ def demo_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def experiment_command(args: argparse.Namespace) -> int:
+def experiment_command(args: ExperimentOptions) -> int:
     """The paper's experiments, resumable run by run (``fourdvla.experiments.registry``);
     ``list`` names them, ``queue`` runs the driver's."""
     if args.name == "list":
@@ -66,7 +101,7 @@ def experiment_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def queue_command(args: argparse.Namespace) -> int:
+def queue_command(args: ExperimentOptions) -> int:
     """Every experiment the driver runs, in its order, one seed at a time (a run cut off
     leaves whole seeds); finished runs are skipped."""
     for experiment in registry.queued():
@@ -84,9 +119,10 @@ def queue_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def probe_command(args: argparse.Namespace) -> int:
+def probe_command(argv: list[str]) -> int:
     """A probe of trained runs (``fourdvla.experiments.probes``), its options its own."""
-    if args.name not in PROBES:
-        raise ValueError(f"probe: unknown {args.name!r}; choose from {', '.join(PROBES)}")
-    importlib.import_module(f"fourdvla.experiments.probes.{args.name}").main(args.args)
+    if not argv or argv[0] not in PROBES:
+        named = argv[0] if argv else ""
+        raise ValueError(f"probe: unknown {named!r}; choose from {', '.join(PROBES)}")
+    importlib.import_module(f"fourdvla.experiments.probes.{argv[0]}").main(argv[1:])
     return 0

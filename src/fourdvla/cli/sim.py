@@ -2,18 +2,63 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
-from fourdvla.cli.args import parse_indices, recording, render_flags
+from fourdvla.cli.args import RenderName, parse_indices, recording, render_flags
 from fourdvla.data.libero import RecordJob, record_all
 from fourdvla.data.store import EpisodeStore
 from fourdvla.sim.rig import rig_report
 
 
-def rig_command(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class RigOptions:
+    suite: str = "libero_spatial"
+    """The LIBERO suite whose scene the rig is drawn in."""
+    task: int = 0
+    """Task index in the suite."""
+    init_state: int = 0
+    """Init state index of the task."""
+    size: int = 192
+    """Image height = width of each view, pixels."""
+    out: str = "outputs/mvbench_rig.png"
+    """The contact sheet; its JSON report goes beside it."""
+
+
+@dataclass(frozen=True)
+class RecordOptions:
+    suite: str = "libero_spatial"
+    """LIBERO suite: libero_spatial, libero_object, libero_goal, libero_10, libero_90."""
+    tasks: str = "0-9"
+    """Task indices, e.g. 0-9 or 0,3."""
+    init_states: str = "0-49"
+    """Init state indices, e.g. 0-49."""
+    cameras: str = "agentview,robot0_eye_in_hand"
+    """Comma-separated LIBERO cameras to render."""
+    rig: str = "none"
+    """MV-Bench views to add: none, train, test, all, or azimuths like 0,15."""
+    height: int = 128
+    """Image height, pixels."""
+    width: int = 128
+    """Image width, pixels."""
+    seed: int = 0
+    """The simulator's seed at each reset."""
+    workers: int = 1
+    """Simulator processes (0: this one)."""
+    replay: str = ""
+    """Episode store whose episodes' actions to replay instead of running the expert."""
+    keep_failed: bool = False
+    """Also store expert rollouts that fail the task."""
+    out: str = "outputs/episodes"
+    """The episode store to write into."""
+    render: RenderName = "libero"
+    """Render mode: libero (LIBERO's look), no-msaa (without multisampling), fast (without
+    multisampling or reflections: about 2.5x faster on software GL, exact depth)."""
+
+
+def rig_command(args: RigOptions) -> int:
     """Render every MV-Bench view with the robot base axes into one picture."""
     out = Path(args.out)
     report = rig_report(args.suite, args.task, args.init_state, args.size, out)
@@ -37,7 +82,7 @@ def record_summary(results: list[dict]) -> str:
     )
 
 
-def record_jobs(args: argparse.Namespace) -> list[RecordJob]:
+def record_jobs(args: RecordOptions) -> list[RecordJob]:
     """The ``RecordJob`` of every episode ``sim record``'s arguments ask for."""
     replay = EpisodeStore(args.replay) if args.replay else None
     options = recording(args)
@@ -62,7 +107,7 @@ def record_jobs(args: argparse.Namespace) -> list[RecordJob]:
     return jobs
 
 
-def record_command(args: argparse.Namespace) -> int:
+def record_command(args: RecordOptions) -> int:
     """Record scripted-expert (or replayed) episodes with calibrated RGB-D."""
     results = record_all(record_jobs(args), workers=args.workers)
     print(record_summary(results))

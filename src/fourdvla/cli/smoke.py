@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -12,7 +13,29 @@ from fourdvla.cli.args import names
 from fourdvla.smoke import smoke_run
 
 
-def smoke_command(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class SmokeOptions:
+    preset: str = "tiny"
+    """Model preset (random init): tiny, small, or a published architecture."""
+    steps: int = 12
+    """Policy steps on one synthetic episode."""
+    views: str = "agentview,wrist"
+    """Comma-separated camera names (synthetic: agentview, wrist, front, side)."""
+    window: int = 20
+    """Temporal window n: frames the sampler chooses from."""
+    num_frames: int = 6
+    """Frames kept k, the current one included."""
+    height: int = 240
+    """Image height, pixels."""
+    width: int = 320
+    """Image width, pixels."""
+    dtype: Literal["bfloat16", "float32"] = "float32"
+    """The model's dtype."""
+    json: str = ""
+    """Also write the results to this JSON file."""
+
+
+def smoke_command(args: SmokeOptions) -> int:
     """A short end-to-end run of the streaming policy on synthetic calibrated RGB-D input."""
     if args.json and not Path(args.json).resolve().parent.is_dir():  # before the run, not after
         raise ValueError(f"json: the folder of {args.json} does not exist")

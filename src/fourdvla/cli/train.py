@@ -76,9 +76,9 @@ def parse_command(argv: list[str]) -> TrainCommand:
     return command
 
 
-def train_command(args: argparse.Namespace) -> int:
+def train_command(argv: list[str]) -> int:
     """Train a recipe on an episode store, or print its memory plan."""
-    command = parse_command(args.argv)
+    command = parse_command(argv)
     recipe = command.settings
     if command.plan:
         from fourdvla.train.plan import format_plan, memory_plan  # the train extra's package

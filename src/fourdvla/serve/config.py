@@ -17,38 +17,46 @@ API_KEY_ENV = "FOURDVLA_API_KEY"
 
 @dataclass(frozen=True)
 class ServeConfig:
-    """Server settings. ``api_key`` is required unless ``host`` is a loopback address; it never
-    shows in the repr.
+    """Server settings, times in seconds. ``api_key`` is required unless ``host`` is a loopback
+    address; it never shows in the repr.
 
-    Attributes (times in seconds):
-        max_message_bytes: websocket message or HTTP body, enforced while reading.
+    Attributes:
+        host: the address to bind; any but a loopback one needs an API key.
+        port: the TCP port, websocket and HTTP both.
+        api_key: the key clients send (never from the command line: ``read_api_key``).
+        max_batch: steps of different robots run in one forward pass at most.
+        max_wait_ms: how long the first step of a batch waits for others, milliseconds.
+        max_message_bytes: a websocket message or HTTP body at most, enforced while reading.
+        max_image_side: an image's height and width at most, pixels.
         max_instruction_tokens: longer instructions are refused (the forward's cost grows with
             the square of the prompt, and one long prompt delays every robot batched after it).
         max_queue: steps waiting for the model; past it a request is refused (HTTP 503,
             websocket close 1013) instead of waiting behind a queue that only grows. Steps
-            without a session (anyone's, in any number) may fill only half of it, and wait
-            behind the sessions' steps.
+            without a session may fill only half of it, and wait behind the sessions' steps.
         max_connections: open TCP connections (HTTP and websocket); past it a connection is
             answered 503 and closed.
         max_http_sessions: HTTP sessions kept; a new one evicts the least recently used only if
-            that one has been idle ``session_idle_s``, else it is refused (503).
+            that one has been idle session_idle_s, else it is refused (503).
+        session_idle_s: how long an HTTP session must have been idle to be evicted.
         request_timeout_s: a step not answered in this time is abandoned (HTTP 504, websocket
             close 1011), leaving no trace in its session.
         header_timeout_s: a connection that has not sent a complete request head in this time
-            is closed (slow headers); ``body_timeout_s`` bounds reading an HTTP body.
+            is closed (slow headers).
+        body_timeout_s: the time to read an HTTP body.
         ws_idle_s: a websocket that sends nothing for this long is closed (1001).
-        shutdown_grace_s: on SIGTERM, steps in flight get this long to be answered; new ones are
-            refused meanwhile.
-        ready_timeout_s: ``/readyz`` is 503 unless the model thread answers within this time.
-        allowed_origins: browser origins (``scheme://host[:port]``) allowed to connect; any
-            other request with an ``Origin`` header is refused (403), so a web page on the
-            robot's computer cannot drive the robot.
-        tls_certfile / tls_keyfile: serve https / wss (both or neither).
+        shutdown_grace_s: on SIGTERM, requests in flight get this long to be answered; new ones
+            are refused meanwhile.
+        ready_timeout_s: /readyz is 503 unless the model thread answers within this time.
+        allowed_origins: browser origins (scheme://host[:port]) allowed to connect; any other
+            request with an Origin header is refused (403), so a web page on the robot's
+            computer cannot drive the robot. Robots send no Origin.
+        tls_certfile: serve https / wss with this certificate (PEM; with tls_keyfile).
+        tls_keyfile: the certificate's private key (PEM).
         transport_nice: how much lower than the model's the scheduling priority of the network
             side runs (the event loop and the threads it starts: receiving, decoding and
-            refusing requests), as ``nice`` counts it (0-19). When requests arrive faster than
-            they can be refused, the CPU still goes to the model first, so a flood of bad input
-            slows other robots' steps less.
+            refusing requests), as nice counts it (0-19). When requests arrive faster than they
+            can be refused, the CPU still goes to the model first, so a flood of bad input slows
+            other robots' steps less.
     """
 
     host: str = "127.0.0.1"
