@@ -8,7 +8,6 @@ import pytest
 
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
-from fourdvla.cli.parser import RENDER_CHOICES
 from fourdvla.sim import LiberoEnv
 from fourdvla.sim.env import RENDER_MODES, render_mode
 
@@ -100,6 +99,13 @@ def test_the_fast_mode_survives_hard_resets_and_multisampling_changes_only_edges
     assert np.abs(plain["rgb"].astype(int) - smooth["rgb"]).mean() < 8
 
 
-def test_the_command_line_offers_every_render_mode_by_its_name():
-    assert set(RENDER_CHOICES) == set(RENDER_MODES)
+def test_every_render_mode_has_its_name():
     assert [render_mode(*flags) for flags in RENDER_MODES.values()] == list(RENDER_MODES)
+
+
+def test_the_options_offer_every_render_mode():
+    import typing
+
+    from fourdvla.cli.args import RenderName
+
+    assert set(typing.get_args(RenderName)) == set(RENDER_MODES)

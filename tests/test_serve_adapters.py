@@ -386,3 +386,14 @@ def test_libero_calibration_for_the_harness_matches_the_simulator():
             env.step(np.array([0.8, -0.5, -0.6, 0.0, 0.0, 0.5, 1.0]))
     finally:
         env.close()
+
+
+def test_every_adapter_is_offered_by_the_command_line():
+    import typing
+
+    from fourdvla.cli.serve import ServeOptions
+    from fourdvla.serve.adapters import ADAPTERS, Adapter
+
+    offered = typing.get_args(typing.get_type_hints(ServeOptions)["adapter"])
+    assert set(offered) == set(ADAPTERS)
+    assert all(issubclass(cls, Adapter) and cls.name == name for name, cls in ADAPTERS.items())

@@ -1,4 +1,6 @@
-"""Closed-loop evaluation in LIBERO, and MV-Bench, which is LIBERO seen from the rig's views.
+"""Closed-loop evaluation in LIBERO, and what every evaluation shares (MV-Bench's too,
+``eval.mvbench``): the checkpoint resolved once, the model's config read, the episodes run and
+``eval_info.json`` written.
 
 The protocol: for each task, init state and seed, a reset (hard, by default, as the common
 protocol does), 10 wait steps, then the policy until success or the suite's step limit
@@ -16,19 +18,14 @@ from pathlib import Path
 
 from fourdvla.eval.remote import ServedModel, served_model
 from fourdvla.eval.report import (
-    azimuth_table,
-    mean_success,
-    polar_plot,
     protocol,
     summarise,
-    view_success,
 )
 from fourdvla.eval.rollout import EvalJob
 from fourdvla.eval.runner import EvalSettings, run_jobs
 from fourdvla.model import FourDVLAConfig
 from fourdvla.model.hub import resolve_checkpoint
 from fourdvla.policy import check_execute
-from fourdvla.sim.cameras import TEST_AZIMUTHS, TRAIN_AZIMUTHS, view_name
 from fourdvla.sim.env import suite_tasks
 
 INFO_FILE = "eval_info.json"
@@ -46,54 +43,15 @@ def evaluate_libero(
     """Evaluate ``settings.checkpoint`` (or the model of ``settings.server``) on LIBERO (every
     task of ``suite`` unless ``tasks``) into ``settings.out``; writes eval_info.json and
     returns it."""
-    settings = _local(settings)
-    config = _model_config(settings)
+    settings = local_settings(settings)
+    config = model_config(settings)
     tasks = list(range(len(suite_tasks(suite)))) if tasks is None else list(tasks)
     camera_map = tuple((v, v) for v in config.views)
     jobs = [EvalJob(suite, t, i, s, camera_map) for s in seeds for t in tasks for i in init_states]
-    return _run(jobs, settings, config, workers, progress)
+    return run_evaluation(jobs, settings, config, workers, progress)
 
 
-def evaluate_mvbench(
-    settings: EvalSettings,
-    azimuths: Sequence[int] | None = None,
-    tasks: Sequence[int] | None = None,
-    init_states: Sequence[int] = range(50),
-    seeds: Sequence[int] = (0,),
-    workers: int = 1,
-    progress: bool = True,
-) -> dict:
-    """MV-Bench: libero_spatial seen from the rig (every view unless ``azimuths``). The model's
-    primary view is fed the rig view ``mv_<azimuth>`` (other views, e.g. the wrist, stay as
-    they are). Results are grouped by view; writes the paper's table (``mvbench_table.txt``) and
-    a polar plot."""
-    settings = _local(settings)
-    config = _model_config(settings)
-    suite = "libero_spatial"
-    tasks = list(range(len(suite_tasks(suite)))) if tasks is None else list(tasks)
-    azimuths = list(azimuths) if azimuths is not None else [*TRAIN_AZIMUTHS, *TEST_AZIMUTHS]
-    jobs = []
-    for a in azimuths:
-        camera_map = ((config.views[0], view_name(a)), *((v, v) for v in config.views[1:]))
-        jobs += [
-            EvalJob(suite, t, i, s, camera_map, rig=(a,), group=view_name(a))
-            for s in seeds
-            for t in tasks
-            for i in init_states
-        ]
-    extra = {**settings.extra, "benchmark": "MV-Bench", "azimuths": azimuths}
-    info = _run(jobs, replace(settings, extra=extra), config, workers, progress)
-    overall = info["overall"]
-    overall["in_view_pc_success"] = mean_success(view_success(info, TRAIN_AZIMUTHS))
-    overall["cross_view_pc_success"] = mean_success(view_success(info, tuple(TEST_AZIMUTHS)))
-    out = Path(settings.out)
-    (out / INFO_FILE).write_text(json.dumps(info, indent=2))
-    (out / "mvbench_table.txt").write_text(azimuth_table(info) + "\n")
-    polar_plot(info, out / "mvbench_polar.png")
-    return info
-
-
-def _local(settings: EvalSettings) -> EvalSettings:
+def local_settings(settings: EvalSettings) -> EvalSettings:
     """The settings with a Hub repository id as checkpoint replaced by its cached snapshot
     (``hub.resolve_checkpoint``, revision main), once: the workers load that folder and the
     results name its weights' sha256."""
@@ -102,7 +60,7 @@ def _local(settings: EvalSettings) -> EvalSettings:
     return replace(settings, checkpoint=str(resolve_checkpoint(settings.checkpoint)))
 
 
-def _model_config(settings: EvalSettings) -> FourDVLAConfig | ServedModel:
+def model_config(settings: EvalSettings) -> FourDVLAConfig | ServedModel:
     """The evaluated model's views and chunk: the checkpoint's config, or the server's word."""
     if settings.server:
         return served_model(settings.server)
@@ -113,7 +71,7 @@ def _model_config(settings: EvalSettings) -> FourDVLAConfig | ServedModel:
     return FourDVLAConfig.load(path / "config.json")
 
 
-def _run(jobs, settings: EvalSettings, config, workers: int, progress: bool):
+def run_evaluation(jobs, settings: EvalSettings, config, workers: int, progress: bool):
     """Run the jobs and write eval_info.json; an ``execute`` the model cannot do is refused
     before any worker starts."""
     check_execute(settings.execute, config.chunk)

@@ -53,7 +53,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from fourdvla.observation import ACTION_DIM
 from fourdvla.policy import FourDVLAPolicy, NonFiniteAction
 from fourdvla.serve import wire
-from fourdvla.serve.adapters import HttpStreams, Native, Stream
+from fourdvla.serve.adapters import Adapter, Native
 from fourdvla.serve.batcher import Batcher, MainThreadExecutor, Unavailable, model_thread
 from fourdvla.serve.config import LOCAL_HOSTS, ServeConfig
 from fourdvla.serve.drain import Requests, drain
@@ -61,6 +61,7 @@ from fourdvla.serve.limits import Admission, BodyTooLarge, check_sizes
 from fourdvla.serve.limits import read_body as _read_body
 from fourdvla.serve.record import Recorder
 from fourdvla.serve.sessions import EvictedSession, HttpSessions, UnknownSession
+from fourdvla.serve.streams import HttpStreams, Stream
 from fourdvla.serve.transport import Guard, uvicorn_config
 
 __all__ = [
@@ -108,7 +109,7 @@ def create_app(
     model,
     config: ServeConfig,
     executor: Executor | None = None,
-    adapter: Native | None = None,
+    adapter: Adapter | None = None,
     recorder: Recorder | None = None,
     about: dict | None = None,
 ):
@@ -374,7 +375,7 @@ def lower_priority(increment: int) -> None:
 def serve(
     load_model: Callable[[], object],
     config: ServeConfig,
-    make_adapter: Callable[[object], Native] | None = None,
+    make_adapter: Callable[[object], Adapter] | None = None,
     recorder: Recorder | None = None,
     about: dict | None = None,
 ) -> None:
