@@ -13,12 +13,12 @@ pixels valid in both the stereo estimate and the truth.
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import time
 from pathlib import Path
 
+import harness
 import numpy as np
 
 CAMERAS = {"exterior_1": "21000001", "exterior_2": "21000002", "wrist": "13000003"}
@@ -87,14 +87,13 @@ def depth_errors(folders: list[Path]) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = harness.parser(__doc__)
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--steps", type=int, default=24, help="rendered states per episode")
     parser.add_argument(
         "--repeat", type=int, default=4, help="convert each rendered episode this many times"
     )
     parser.add_argument("--work", default="outputs/bench_droid", help="scratch folder")
-    parser.add_argument("--out", help="write the figures here as JSON")
     args = parser.parse_args()
 
     from fourdvla.data.droid import DroidConversion, convert_droid
@@ -162,8 +161,7 @@ def main() -> None:
         "machine": "2 CPU cores, no GPU",
     }
     print(f"2 workers / 1 worker: {result['speedup_2_workers']:.2f}x")
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    harness.write(args.out, args, result)
 
 
 if __name__ == "__main__":

@@ -11,11 +11,10 @@ writes JSON.
 
 from __future__ import annotations
 
-import argparse
-import json
 import multiprocessing as mp
 import time
-from pathlib import Path
+
+import harness
 
 from fourdvla.sim import LiberoEnv
 from fourdvla.sim.expert import expert_for_task
@@ -38,13 +37,12 @@ def run_task(args: tuple) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = harness.parser(__doc__)
     parser.add_argument("--suite", default="libero_spatial")
     parser.add_argument("--tasks", default="0-9")
     parser.add_argument("--states", default="0-49")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out")
     args = parser.parse_args()
     from fourdvla.cli.args import parse_indices
 
@@ -74,17 +72,7 @@ def main() -> None:
         f"all  {total}/{n} = {100 * total / n:.1f}%; lowest task "
         f"{min(r['pc_success'] for r in results):.0f}%; {elapsed:.0f} s"
     )
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        summary = {
-            "args": vars(args),
-            "tasks": results,
-            "successes": total,
-            "episodes": n,
-            "elapsed_s": elapsed,
-        }
-        Path(args.out).write_text(json.dumps(summary, indent=2))
-        print(f"wrote {args.out}")
+    harness.write(args.out, args, results, successes=total, episodes=n, elapsed_s=elapsed)
 
 
 if __name__ == "__main__":

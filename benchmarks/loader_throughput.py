@@ -13,13 +13,12 @@ the same batches.
 
 from __future__ import annotations
 
-import argparse
-import json
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
+import harness
 import numpy as np
 import torch
 
@@ -91,13 +90,12 @@ def step_time(model, batch, repeats: int) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = harness.parser(__doc__)
     parser.add_argument("--episodes", type=int, default=4)
     parser.add_argument("--steps", type=int, default=40)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--batches", type=int, default=6, help="timed batches per setting")
     parser.add_argument("--skip-1b", action="store_true")
-    parser.add_argument("--out")
     args = parser.parse_args()
     torch.set_num_threads(2)
 
@@ -129,10 +127,7 @@ def main() -> None:
             f"worker supplies a sample in {1 / rates[1]:.3f} s = "
             f"{(1 / rates[1]) / step:.1%} of it"
         )
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"args": vars(args), "results": results}, indent=2))
-        print(f"wrote {args.out}")
+    harness.write(args.out, args, results)
 
 
 if __name__ == "__main__":

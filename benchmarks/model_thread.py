@@ -14,6 +14,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import harness
+
 
 def step_p50(checkpoint: str, stream: list[dict], steps: int = 30) -> float:
     from fourdvla.model import FourDVLA
@@ -44,10 +46,9 @@ def measure(checkpoint: str, on_worker: bool, results) -> None:
 
 
 def main() -> None:
-    import argparse
     import multiprocessing as mp
 
-    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help, no options
+    harness.parser(__doc__).parse_args()  # --help; the figures print
 
     import torch
 

@@ -35,7 +35,6 @@ serve`` (its defaults) in its own process, the tiny model.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
@@ -51,6 +50,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from pathlib import Path
 
+import harness
 import httpx
 import json_numpy
 import msgpack
@@ -541,7 +541,7 @@ class Victim(threading.Thread):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = harness.parser(__doc__)
     parser.add_argument("--quiet-seconds", type=float, default=30)
     parser.add_argument("--seconds", type=float, default=90, help="the attack phase")
     parser.add_argument("--flood-seconds", type=float, default=20)
@@ -555,7 +555,6 @@ def main() -> None:
     parser.add_argument(
         "--transport-nice", type=int, default=10, help="the server's --transport-nice"
     )
-    parser.add_argument("--out")
     args = parser.parse_args()
     if args.harness_cpus:  # before any thread starts: new threads inherit the main one's
         os.sched_setaffinity(0, cpus(args.harness_cpus))
@@ -592,10 +591,7 @@ def main() -> None:
             server.terminate()
             server.wait(timeout=30)
     print_report(report)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"args": vars(args), **report}, indent=2))
-        print(f"wrote {args.out}")
+    harness.write(args.out, args, report)
 
 
 def cpus(text: str) -> set[int]:

@@ -22,7 +22,6 @@ and the adapter's conversion alone, timed in process.
 
 from __future__ import annotations
 
-import argparse
 import json
 import socket
 import statistics
@@ -33,6 +32,7 @@ import threading
 import time
 from pathlib import Path
 
+import harness
 import numpy as np
 
 
@@ -375,13 +375,12 @@ def print_adapters(report: dict) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = harness.parser(__doc__)
     parser.add_argument("--checkpoint", help="a from_pretrained folder (default: a tiny model)")
     parser.add_argument("--requests", type=int, default=20, help="per client")
     parser.add_argument(
         "--max-wait-ms", type=float, default=5.0, help="the batching server's wait for more"
     )
-    parser.add_argument("--out")
     parser.add_argument(
         "--adapters", action="store_true", help="the peer adapters' overhead beside the native one"
     )
@@ -390,10 +389,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             report = adapters(args.requests, Path(tmp))
         print_adapters(report)
-        if args.out:
-            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.out).write_text(json.dumps({"args": vars(args), **report}, indent=2))
-            print(f"wrote {args.out}")
+        harness.write(args.out, args, report)
         return
 
     from fourdvla.model import FourDVLA
@@ -469,17 +465,14 @@ def main() -> None:
         batched = next(r for r in rows if r["mode"] == "batching" and r["clients"] == clients)
         gain = batched["requests_per_s"] / plain["requests_per_s"]
         print(f"batching at {clients} clients: {gain:.2f}x the throughput")
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        report = {
-            "args": vars(args),
-            "in_process_p50_ms": local_p50,
-            "in_process_p99_ms": percentile(local, 99),
-            "one_client_paired": pair,
-            "results": rows,
-        }
-        Path(args.out).write_text(json.dumps(report, indent=2))
-        print(f"wrote {args.out}")
+    harness.write(
+        args.out,
+        args,
+        rows,
+        in_process_p50_ms=local_p50,
+        in_process_p99_ms=percentile(local, 99),
+        one_client_paired=pair,
+    )
 
 
 if __name__ == "__main__":

@@ -44,6 +44,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import harness
+
 CONFIGS = ("demo-cpu", "internvl2.5-1b")
 
 
@@ -260,7 +262,7 @@ def run_config(args, config: str, data: Path) -> list[dict]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = harness.parser(__doc__)
     parser.add_argument("--configs", default=",".join(CONFIGS))
     parser.add_argument("--processes", default="1,2")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
@@ -279,7 +281,6 @@ def main() -> None:
         default=",".join(CONFIGS),
         help="configs also run as one process on one thread",
     )
-    parser.add_argument("--out", default="")
     # The launched side.
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--config", help=argparse.SUPPRESS)
@@ -309,25 +310,15 @@ def main() -> None:
             samples = steps * max(args.batch_demo, args.batch_1b)
             build_store(data, model.views, max(model.current_size), samples)
             rows += run_config(args, config, data)
-    cpu = ""
-    if args.device == "cpu":
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if "model name" in line), "")
     result = {
         "device": args.device,
-        "machine": {
-            "cpu": cpu,
-            "cores": os.cpu_count(),
-            "gpu": torch.cuda.get_device_name() if args.device == "cuda" else None,
-        },
         "torch": torch.__version__,
         "warmup_steps": args.warmup,
         "timed_steps": {"demo-cpu": args.steps, "internvl2.5-1b": args.steps_1b},
         "rows": rows,
     }
     print(table(rows, args.device))
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    harness.write(args.out, args, rows, **{k: v for k, v in result.items() if k != "rows"})
 
 
 if __name__ == "__main__":
