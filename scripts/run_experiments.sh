@@ -4,7 +4,7 @@
 # experiment's proprioceptive arm (its first run crashed in every episode), then the
 # pretraining experiment and the two-level chaos-long.
 # Finished runs are skipped. Each finished run's files are committed as they land (only the
-# results folders), so an interrupted experiment continues in a later session.
+# results folders), so an interrupted experiment continues on a later run, on any machine.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 RESULTS=(results/mvbench results/history results/pretrain results/chaos-long)

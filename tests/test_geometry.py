@@ -244,7 +244,7 @@ def test_change_robot_frame_matches_the_appendix_equations():
 
 
 def test_the_rotation_delta_is_conjugated_in_the_datas_own_parametrisation():
-    # The example: the frame rotated by Rz(90 deg). As an axis-angle vector (LIBERO's OSC
+    # The example: the frame rotated by Rz(90 deg). As an axis-angle vector (LIBERO's OSC
     # action) the delta's axis turns with the frame; Euler conjugation gives another vector.
     q = Rotation.from_euler("z", 90, degrees=True)
     action = np.array([0.1, 0.2, 0.3, 0.6, -0.4, 0.3, 1.0])

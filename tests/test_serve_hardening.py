@@ -1,4 +1,4 @@
-"""The policy server probed as an attacker on the same machine would (issue 15, items 1-11):
+"""The policy server probed as an attacker on the same machine would (items 1-11 below):
 each test makes the attack on loopback and checks that it is refused or contained, and that
 the other robots never notice."""
 

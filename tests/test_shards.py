@@ -80,7 +80,7 @@ def test_new_sources_rebuild_their_shards_and_the_stream_reads_the_manifest(tmp_
 
 
 def test_a_batch_mixes_many_episodes():
-    """The issue's measurement: 1024 episodes of 100 steps, a shuffle buffer of 256, batches of
+    """The measurement: 1024 episodes of 100 steps, a shuffle buffer of 256, batches of
     64. Reading episodes one after another gave 9.4 distinct episodes a batch (a uniform shuffle
     of all samples: about 62); interleaving the stream's default 512 open episodes must come
     near the uniform (measured: 60.2 on average, 54 at the least)."""

@@ -82,8 +82,8 @@ ARMS = (
     Arm("diffusion", "action head", ("model.head=diffusion",), 27.0),
     Arm("proprio", "proprioception", ("model.proprio=true",), 16.4),
 )
-# ``fourdvla experiment history-budget`` (issue 18's options): the paper's history token budget
-# against cheaper ones. At the tiny model's sizes (current 112, history 56 pixels) a history frame
+# ``fourdvla experiment history-budget``: the paper's history token budget against the cheaper
+# options of docs/ablations.md. At the tiny model's sizes (current 112, history 56 pixels) a history frame
 # has 2 x 2 tokens and history_pool=2 leaves one, the same factor of 4 as 64 -> 16 tokens on the
 # 1B architecture at 224. The mbs arm is the history experiment's own (the same recipe and run
 # folder), so its training and evaluation are shared, not repeated.
