@@ -1,6 +1,6 @@
 """The coordinate-chaos frame change against LIBERO's own controller: a LIBERO action's rotation
 is an axis-angle vector, so only the "rotvec" conjugation describes, in a rotated robot frame, the
-motion the controller commands (a frame change that read Euler angles for every dataset broke it)."""
+motion the controller commands (a frame change reading Euler angles for every dataset broke it)."""
 
 import numpy as np
 import pytest
