@@ -85,8 +85,8 @@ ARMS = (
 # ``fourdvla experiment history-budget``: the paper's history token budget against the cheaper
 # options of docs/ablations.md. At the tiny model's sizes (current 112, history 56 pixels) a
 # history frame has 2 x 2 tokens and history_pool=2 leaves one, the same factor of 4 as 64 -> 16
-# tokens on the 1B architecture at 224. The mbs arm is the history experiment's own (the same recipe and run
-# folder), so its training and evaluation are shared, not repeated.
+# tokens on the 1B architecture at 224. The mbs arm is the history experiment's own (the same
+# recipe and run folder), so its training and evaluation are shared, not repeated.
 BUDGET_GROUP = "history budget (MBS, k = 3, n = 10)"
 BUDGET_ARMS = (
     Arm("mbs", BUDGET_GROUP),
