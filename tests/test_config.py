@@ -419,3 +419,15 @@ def test_plan_command_prints_the_table(capsys):
     assert memory_plan(get_recipe("demo-cpu"))[0].parameters == int(
         out.split("parameters ")[1].split(":")[0].replace(",", "")
     )
+
+
+def test_every_model_field_has_help_of_its_own():
+    from fourdvla.model.configuration import FourDVLAConfig
+    from fourdvla.train.recipes import BACKBONE_FIELDS, _config_docs
+
+    docs = _config_docs()
+    shown = [f.name for f in dataclasses.fields(FourDVLAConfig) if f.name not in BACKBONE_FIELDS]
+    assert all(docs[name] for name in shown)
+    pairs = [("current_size", "history_size"), ("window", "num_frames"), ("chunk", "head_hidden")]
+    pairs += [("lambda_d", "direction_eps"), ("diffusion_steps", "diffusion_inference_steps")]
+    assert all(docs[a] != docs[b] for a, b in pairs)

@@ -154,9 +154,12 @@ class FourDVLAConfig:
         backbone: preset name or checkpoint path the backbone came from (informational).
         views: camera names of the current frame; the first is the primary view, the only one kept
             as history (the paper: front + wrist now, front only in history).
-        current_size / history_size: (height, width) in pixels the current views and the history
-            frames are resized to; multiples of 28 (patch 14, pixel-shuffle 2).
-        window: temporal window n in frames; num_frames: k, frames kept including the current one.
+        current_size: (height, width) in pixels the current views are resized to; a multiple
+            of 28 (patch 14, pixel-shuffle 2).
+        history_size: (height, width) in pixels the history frames are resized to; a multiple of
+            28.
+        window: temporal window n: the frames t, t - 1, ..., t - n + 1 the sampler chooses from.
+        num_frames: k, the frames kept, the current one included.
         sampler: how history is read (docs/ablations.md): "mbs" (memory bank sampling over
             thumbnail phi features, the paper's), "uniform" (k evenly spaced frames), "single"
             (no history: n and k are not used), "grid" (uniform k, each history frame pooled to
@@ -164,11 +167,14 @@ class FourDVLAConfig:
             (uniform k, each history frame read by qformer_queries learned queries in
             qformer_layers cross-attention layers) or "adaptive" (LongVU's adaptive pooling over
             every frame of the window; k - 1 caps the history frames it keeps).
-        grid_size / grid_queries: Grid Pooling's content grid side and context tokens (2, 8).
-        qformer_queries / qformer_layers: the per-frame Q-Former's queries and layers (10, 2).
-        adaptive_frame_threshold / adaptive_token_threshold: Adaptive Pooling's cosine
-            similarity above which a frame (its mean token) or a token (at the same grid
-            position) is redundant with the last kept frame and dropped (0.99, 0.96).
+        grid_size: Grid Pooling's content grid side (its grid_size^2 pooled tokens a frame).
+        grid_queries: Grid Pooling's learned context tokens a frame.
+        qformer_queries: the per-frame Q-Former's learned queries (its tokens a frame).
+        qformer_layers: the per-frame Q-Former's cross-attention layers.
+        adaptive_frame_threshold: Adaptive Pooling's cosine similarity above which a frame (its
+            mean token) is redundant with the last kept frame and dropped.
+        adaptive_token_threshold: Adaptive Pooling's cosine similarity above which a token is
+            redundant with the same grid position of the last kept frame and dropped.
         history_from_current: a history frame's vision features come from its encode at
             current_size, each f x f block of patches averaged to one patch of the history grid
             (f = current_size / history_size, the same whole number on both axes), instead of a
@@ -180,8 +186,8 @@ class FourDVLAConfig:
             projector (the 3D embedding is added before): 1 keeps the paper's 64 tokens at
             224 x 224, 2 leaves 16, 4 leaves 4. For the mbs, uniform and adaptive samplers.
         spatial: add the 3D embedding of the patch points (the spatial vision tokens).
-        spatial_hidden / fourier_bands: the embedding MLP's width and its number of Fourier
-            frequency bands (0 = raw coordinates).
+        spatial_hidden: the 3D embedding MLP's hidden width.
+        fourier_bands: the 3D embedding's Fourier frequency bands (0: raw coordinates).
         min_valid_fraction: a patch with fewer valid depth pixels gets no 3D embedding.
         crop_area: fraction of each image's area the model sees, in a box of the image's aspect
             ratio: the training augmentation crops a random box of this area, inference and
@@ -191,17 +197,20 @@ class FourDVLAConfig:
             (learnable, added to the frame's tokens), "sinusoidal" (fixed, added), "absolute"
             (learnable, added, indexed by the frame's absolute step), or "none".
         max_timestep: size of the absolute-step table (steps beyond it share the last entry).
-        chunk: number of future actions the head predicts; head_hidden: its hidden width.
-        lambda_d: weight of the directional loss; direction_eps: the epsilon of d(x) in the
-            units of the normalised actions (both for the MLP head's loss only).
+        chunk: the number of future actions the head predicts.
+        head_hidden: the action head's hidden width.
+        lambda_d: the weight of the directional loss term (the MLP head's loss).
+        direction_eps: the epsilon of the direction d(x) = x / (||x|| + eps), in normalised
+            action units (the MLP head's loss).
         freeze_vision: keep the vision tower frozen (the paper does, in both stages).
         head: "mlp" (regression on the action query's hidden state, the paper's), "autoregressive"
             (OpenVLA's 256 bins per dimension as tokens, greedy decoding) or "diffusion" (a
             conditional denoiser, DDIM sampling); docs/ablations.md.
-        diffusion_steps / diffusion_inference_steps: the diffusion head's training timesteps T
-            and its DDIM sampling steps (1..T).
+        diffusion_steps: the diffusion head's training timesteps T.
+        diffusion_inference_steps: the diffusion head's DDIM sampling steps (1..T).
         proprio: feed the observation's ``state`` as one token before the action query (the
-            paper finds it hurts); proprio_dim: the state's length D (8 for LIBERO, 7 for DROID).
+            paper finds it hurts).
+        proprio_dim: the state's length D (8 for LIBERO, 7 for DROID).
     """
 
     internvl: dict

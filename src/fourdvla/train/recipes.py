@@ -139,7 +139,8 @@ class Recipe:
     preset: str = "tiny"
     """Model architecture (random init) when init_from is empty."""
     init_from: str = ""
-    """Local InternVL checkpoint folder (transformers format) or fourdvla checkpoint to start at."""
+    """InternVL checkpoint (transformers format) or fourdvla checkpoint to start at: a local
+    folder or a Hub repository id (org/name, through huggingface_hub's cache)."""
     model: ModelFields = field(default_factory=dict)
     """FourDVLAConfig fields; over a fourdvla init_from's, a part they resize starts afresh."""
     normalization: Literal["bounds_q99", "droid_scale"] = "bounds_q99"
