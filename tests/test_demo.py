@@ -35,6 +35,9 @@ def test_quick_demo_runs_both_arms_writes_a_report_and_resumes(tmp_path):
     assert results["gap_points"] == pytest.approx(
         results["arms"]["3d"]["pc_success"] - results["arms"]["rgb"]["pc_success"]
     )
+    assert "one training seed is one draw" in done.stdout and results["machine"]["cpu_model"]
+    for cells in results["arms"].values():  # what says "the same model" and "no crash"
+        assert cells["crashed"] == 0 and len(cells["weights_sha256"]) == 64
     assert (report / "loss.png").stat().st_size > 1000
     assert (report / "mvbench_polar.png").stat().st_size > 1000
     table = (report / "table.md").read_text()
@@ -63,17 +66,20 @@ def test_a_quick_run_does_not_share_the_full_runs_folder():
     assert DemoSettings.smoke().quick and not DemoSettings().quick
 
 
-def test_the_demo_is_the_mvbench_experiments_in_view_half_at_one_seed():
+def test_the_demo_is_the_pretraining_experiments_scratch_arms_in_view_at_one_seed():
     from fourdvla.demo import DemoSettings
-    from fourdvla.experiments import MVBenchProtocol
+    from fourdvla.experiments import PretrainProtocol
 
-    demo, experiment = DemoSettings().protocol(), MVBenchProtocol()
+    demo, experiment = DemoSettings().protocol(), PretrainProtocol()
     assert demo.seeds == (0,) and demo.cross_views == ()
     assert demo.arms == ("rgb", "3d")
-    # the same data, training and test as the experiment's seed 0: its runs are comparable
-    assert demo.recording == experiment.recording
-    assert demo.training == experiment.training
+    # the same data, training and test as that experiment's from-scratch arms at seed 0
+    assert demo.recording == experiment.recording(40) and demo.recording.reflections is False
     assert demo.evaluation == experiment.evaluation
+    for arm in demo.arms:
+        ours = demo.training.recipe(demo.recording, arm, 0)
+        assert ours == experiment.finetune_recipe(arm, 0)
+    assert set(demo.recording.pool) == {a for a in experiment.views if experiment.offset(a) == 0}
 
 
 def test_a_run_folder_trained_with_another_recipe_is_refused(tmp_path):

@@ -1,25 +1,30 @@
 """``fourdvla demo``: why 4D-VLA exists, on one CPU box, from scripted demonstrations to
 closed-loop success of two models.
 
-The demo is the MV-Bench experiment's in-view half at one training seed
-(``experiments.mvbench``, seed 0, no cross views): scripted-expert trajectories of one
+The demo is MV-Bench's in-view protocol at one training seed, rendered in the fast mode: the
+same recording, training and test as the pretraining experiment's two arms trained from scratch
+at that seed (``experiments.pretrain``, in-view views only). Scripted-expert trajectories of one
 libero_spatial task, each rendered from three of the MV-Bench rig's six training views, train
 two tiny models that differ only in the spatial embedding: the single-view RGB model and the
 RGB-D model with spatial vision tokens. Both are tested closed loop on held-out init states from
-all six views. With the camera changing from sample to sample, only the second knows where its
-pixels are in the robot's frame.
+all six views.
+
+One training seed is one draw: the training's randomness, and the machine's arithmetic (training
+numerics differ between CPUs), decide where a seed lands, so the demo prints its draw with its
+intervals and leaves claims to the experiments' seed-level tests (docs/results.md). On the same
+kind of machine a run is reproducible bit for bit (the weights' sha256 in ``results.json``).
 
 1. Record the trajectories into an episode store (reused when already there).
-2. Train both models (the experiment's ``demo-cpu`` recipe with a view pool).
+2. Train both models (the ``demo-cpu`` recipe with a view pool).
 3. Evaluate both from the six training views.
-4. Write a report folder: ``results.json`` (both arms, with 95% intervals), ``table.md``,
-   ``mvbench_polar.png``, ``loss.png`` and one rollout video per arm.
+4. Write a report folder: ``results.json`` (both arms, with 95% intervals, crash counts, the
+   weights' sha256 and the machine), ``table.md``, ``mvbench_polar.png``, ``loss.png`` and one
+   rollout video per arm.
 
 Every stage resumes: the store skips recorded episodes, training continues from its latest
 checkpoint, the evaluation skips finished episodes, and an arm whose results file is in the
 report is not run again. A quick run has its own default folder (``outputs/demo-quick``); a run
-folder trained with another recipe, or recordings of another size, are refused before anything
-is recorded.
+folder trained with another recipe is refused before anything is recorded.
 """
 
 from __future__ import annotations
@@ -32,9 +37,10 @@ from pathlib import Path
 
 from fourdvla.experiments import MVBenchProtocol, mvbench, run_mvbench
 from fourdvla.experiments.common import LABELS, record, store_of
+from fourdvla.hardware import machine_facts
 from fourdvla.train.trainer import check_recipe
 
-SEED = 0  # the training seed: the demo is one seed of the experiment, which has three
+SEED = 0  # the training seed: the demo is one seed of the experiments, which have several
 
 
 @dataclass(frozen=True)
@@ -52,9 +58,11 @@ class DemoSettings:
         return cls(**{"out": "outputs/demo-quick", **changes, "quick": True})
 
     def protocol(self) -> MVBenchProtocol:
-        """MV-Bench in-view at one seed: the experiment's recording, training and test."""
+        """MV-Bench in-view at one seed, in the fast render mode (no multisampling, no
+        reflections): the pretraining experiment's target recording, training and test."""
         base = MVBenchProtocol.quick() if self.quick else MVBenchProtocol()
-        return replace(base, seeds=(SEED,), cross_views=())
+        fast = replace(base.recording, antialias=False, reflections=False)
+        return replace(base, recording=fast, seeds=(SEED,), cross_views=())
 
 
 def loss_plot(metrics: dict[str, Path], path: Path) -> None:
@@ -76,6 +84,11 @@ def loss_plot(metrics: dict[str, Path], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def intervals_overlap(a, b) -> bool:
+    """Whether two (low, high) intervals share any point."""
+    return a[0] <= b[1] and b[0] <= a[1]
 
 
 def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
@@ -104,6 +117,8 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
             "pc_success": cells["pc_success"],
             "ci95": cells["ci95"],
             "per_view": cells["per_view"],
+            "crashed": result["crashed"],
+            "weights_sha256": result["weights_sha256"],  # the same bytes: the same model
             "train_s": result["train_s"],  # when it was trained: a resumed demo reads it back
             "eval_s": result["eval_s"],
         }
@@ -123,6 +138,8 @@ def run_demo(settings: DemoSettings, progress: bool = True) -> dict:
         "held_out_init_states": list(protocol.evaluation.init_states),
         "arms": arms,
         "gap_points": arms["3d"]["pc_success"] - arms["rgb"]["pc_success"],
+        "intervals_overlap": intervals_overlap(arms["3d"]["ci95"], arms["rgb"]["ci95"]),
+        "machine": machine_facts(),
         "record_s": record_s,
         "total_s": time.perf_counter() - start,  # this call's: a resumed demo's is shorter
     }

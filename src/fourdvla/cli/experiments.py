@@ -56,7 +56,8 @@ def demo_command(args: DemoOptions) -> int:
     arms = results["arms"]
     episodes = arms["rgb"]["episodes"]
     print(
-        f"demo: MV-Bench in-view, training seed {results['training_seed']}, {episodes} "
+        f"demo: MV-Bench in-view (fast render mode), training seed {results['training_seed']}, "
+        f"{episodes} "
         f"held-out episodes per model (closed loop, from the {len(results['view_azimuths_deg'])} "
         "training views):"
     )
@@ -66,6 +67,12 @@ def demo_command(args: DemoOptions) -> int:
             f"  {LABELS[arm]:<28} {cells['successes']}/{cells['episodes']} = "
             f"{cells['pc_success']:.0f}% (95% interval {low:.0f}-{high:.0f}%)"
         )
+    overlap = results["intervals_overlap"]
+    print(
+        "one training seed is one draw (its randomness and this CPU's arithmetic): the intervals "
+        + ("overlap, so this draw alone does not separate the arms" if overlap else "are apart")
+        + "; the experiments' seed-level tests are in docs/results.md"
+    )
     print(
         f"report: {settings.out}/report (record {results['record_s']:.0f} s, this run "
         f"{results['total_s']:.0f} s)"
