@@ -82,7 +82,7 @@ def test_help_shows_every_recipe_and_model_field_with_the_recipes_values(capsys)
     # The chosen recipe's values are the defaults shown, each field with its docstring.
     assert "Global batch (all processes and accumulation steps together). (default: 128)" in shown
     assert "--model.current-size INT INT" in shown and "(default: 448 448)" in shown
-    assert "temporal window n in frames" in shown  # FourDVLAConfig's own docstring
+    assert "temporal window n: the frames t" in shown  # FourDVLAConfig's own docstring
     assert "--resume " in shown and "--allow-changed-config " in shown and "--plan " in shown
 
 

@@ -11,7 +11,7 @@ pytest.importorskip("libero.libero", reason="needs the sim extra")
 
 
 def test_quick_demo_runs_both_arms_writes_a_report_and_resumes(tmp_path):
-    from fourdvla.experiments.common import interval
+    from fourdvla.experiments.results import interval
 
     out = tmp_path / "demo"
     command = [sys.executable, "-m", "fourdvla.cli", "demo", "--quick", "--out", str(out)]

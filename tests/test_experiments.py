@@ -189,14 +189,15 @@ def test_the_budget_experiment_is_the_history_one_with_other_arms():
 
 def test_the_long_chaos_variant_changes_only_the_steps_and_trains_in_folders_of_its_own():
     default, long = ChaosProtocol(), ChaosProtocol.long()
-    assert dataclasses.replace(long, training=default.training) == default
+    assert dataclasses.replace(long, training=default.training, levels=default.levels) == default
+    assert long.levels == (default.levels[0], default.levels[-1])
     assert long.training.steps == 3 * default.training.steps
     # The default's id is the one its committed results were made under; the variant's differs.
     assert protocol_id(default) == "34fa323aaec7"
     assert protocol_id(long) != protocol_id(default)
     assert default.run_dir("3d_level3_seed0") == "3d_level3_seed0"
     assert ChaosProtocol.quick().run_dir("3d_level1_seed0") == "3d_level1_seed0"
-    assert long.run_dir("3d_level3_seed0") == "3d_level3_seed0_steps3000"
+    assert long.run_dir("3d_level1_seed0") == "3d_level1_seed0_steps3000"
 
 
 def test_recording_starts_no_worker_when_the_store_has_every_trajectory(tmp_path):

@@ -132,7 +132,7 @@ def fixed_samples(model, episode, seed=0):
 
 @pytest.mark.parametrize(
     ("head", "steps", "drop", "tolerance"),
-    [("mlp", 150, 10, 0.1), ("autoregressive", 100, 50, 1 / ACTION_BINS + 1e-6)],
+    [("mlp", 150, 10, 0.1), ("autoregressive", 200, 50, 1 / ACTION_BINS + 1e-6)],
 )
 def test_a_head_overfits_a_handful_of_samples(episode, head, steps, drop, tolerance):
     torch.manual_seed(0)

@@ -48,7 +48,7 @@ ALLOWED = {
         "sim",
         "train",
     },
-    "demo": {"data", "experiments", "train"},
+    "demo": {"data", "experiments", "hardware", "train"},
     "calibration_check": {"calibration", "data", "geometry", "sim"},
 }
 EXTRAS = ("sim", "train", "serve", "droid", "rlds", "h5py", "LIBERO", "robosuite", "extra")

@@ -5,6 +5,7 @@ import pytest
 import torch
 from helpers import make_sample, randomise_spatial_embedding, small_model
 
+from fourdvla.hardware import runtime_dtype
 from fourdvla.geometry import intrinsics_from_fov, look_at, patch_points, resize_intrinsics
 from fourdvla.model import BACKBONES, FourDVLA, FourDVLAConfig, Sample, action_loss
 from fourdvla.model.processor import IMAGENET_MEAN
@@ -187,7 +188,9 @@ def test_save_and_load_give_identical_outputs(tmp_path, episode, dtype):
     assert {"config.json", "model.safetensors", "action_stats.json"} <= files
     assert not any(name.endswith((".bin", ".pt", ".pkl")) for name in files)
 
-    loaded = FourDVLA.from_pretrained(tmp_path / "ckpt")
+    # Unasked, the weights run as stored, except half precision on a CPU without bf16 units.
+    assert FourDVLA.from_pretrained(tmp_path / "ckpt").dtype == runtime_dtype(dtype, "cpu")
+    loaded = FourDVLA.from_pretrained(tmp_path / "ckpt", dtype=dtype)
     assert loaded.dtype == dtype
     assert loaded.processor.normalizer == model.processor.normalizer
     saved, original = loaded.config.to_dict(), model.config.to_dict()
@@ -245,8 +248,11 @@ def test_from_a_local_internvl_checkpoint(tmp_path, episode):
     for name, tensor in reference.model.language_model.state_dict().items():
         assert torch.equal(model.vlm.language_model.state_dict()[name], tensor), name
     assert predict(model, [make_sample(model, episode, 3, [1])]).shape == (1, 1, 7)
-    with pytest.raises(ValueError, match=r"no config\.json"):
+    with pytest.raises(FileNotFoundError, match="no such folder"):
         FourDVLA.from_internvl(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match=r"no config\.json"):
+        FourDVLA.from_internvl(tmp_path / "empty")
 
 
 def _expected_parameters(internvl: dict) -> int:
@@ -266,7 +272,7 @@ def _expected_parameters(internvl: dict) -> int:
     return vision + projector + text
 
 
-@pytest.mark.parametrize("name", sorted(set(BACKBONES) - {"tiny"}))
+@pytest.mark.parametrize("name", sorted(set(BACKBONES) - {"tiny", "small"}))  # test sizes
 def test_published_architectures(name):
     from transformers import AutoModel, InternVLConfig
 

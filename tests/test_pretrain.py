@@ -12,6 +12,7 @@ import pytest
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
 from fourdvla.data.store import EpisodeStore
+from fourdvla.experiments.common import store_path
 from fourdvla.experiments.pretrain import PretrainProtocol, run_pretrain
 from fourdvla.experiments.pretrain_report import goals
 from fourdvla.experiments.results import protocol_id
@@ -75,7 +76,7 @@ def test_quick_pretrains_two_models_and_fine_tunes_four_arms(quick):
 
 def test_the_corpus_is_drawn_around_each_scene_in_the_fast_mode(quick):
     root, _ = quick
-    store = EpisodeStore(root / "out" / "episodes-corpus")
+    store = EpisodeStore(store_path(root / "out", PretrainProtocol.quick().corpus))
     assert set(store.index) == {"libero_spatial_task01_init00", "libero_object_task00_init00"}
     for name in store.index:
         with store.open(name) as reader:

@@ -203,15 +203,24 @@ def test_a_chunked_body_is_refused_once_over_the_limit(model):
         Served(model, max_message_bytes=1 << 20) as served,
         socket.create_connection(("127.0.0.1", served.config.port)) as sock,
     ):
+        # The server answers and closes while the body is still coming, so the reply is read as
+        # it arrives (in a thread), before the reset that the unread rest of the body causes.
+        sock.settimeout(10)
+        reply = []
+        reader = threading.Thread(target=lambda: reply.append(sock.recv(4096)))
+        reader.start()
         sock.sendall(
             b"POST /act HTTP/1.1\r\nHost: 127.0.0.1\r\nTransfer-Encoding: chunked\r\n"
             b"Content-Type: application/json\r\n\r\n"
         )
         chunk = b"%x\r\n" % (64 << 10) + b" " * (64 << 10) + b"\r\n"
-        for _ in range(32):  # 2 MiB, and the body never ends
-            sock.sendall(chunk)
-        sock.settimeout(5)
-        assert sock.recv(4096).startswith(b"HTTP/1.1 413")
+        try:
+            for _ in range(32):  # 2 MiB, and the body never ends
+                sock.sendall(chunk)
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # refused mid-body, as it should be
+        reader.join(10)
+        assert reply and reply[0].startswith(b"HTTP/1.1 413")
 
 
 # 5. HTTP sessions and their owners.

@@ -59,10 +59,10 @@ class ChaosProtocol(Protocol):
     @classmethod
     def long(cls) -> ChaosProtocol:
         """``fourdvla experiment chaos-long``: the same experiment trained for 3000 steps, not
-        1000, at levels 0 and 3 (no rotation, and ±90 degrees). Registered after the
-        frame-tracking probe found the 3D model reading its frame from its points only after
-        1000 steps (docs/results.md); its levels were cut to these two after one of its runs,
-        to fit the budget beside the pretraining experiment."""
+        1000, at two levels: no rotation and ±90 degrees (runs named level0 and level1).
+        Registered after the frame-tracking probe found the 3D model reading its frame from its
+        points only after 1000 steps (docs/results.md); its levels were cut to these two after
+        one of its runs, to fit the budget beside the pretraining experiment."""
         return cls(training=Training(steps=3000), levels=(0.0, 90.0))
 
     def run_dir(self, name: str) -> str:
@@ -235,7 +235,7 @@ register(
 register(
     Experiment(
         "chaos-long",
-        "coordinate-system chaos trained 3000 steps, levels 0 and 3",
+        "coordinate-system chaos trained 3000 steps, at 0 and ±90 degrees",
         ChaosProtocol.long,
         ChaosProtocol.quick,
         run_chaos,

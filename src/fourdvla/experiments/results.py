@@ -219,13 +219,14 @@ class ResultsFolder:
         return result
 
     def _same_protocol(self, result: dict) -> bool:
+        """Made under this protocol, or under it with other seeds (more seeds keep the runs)."""
         if result.get("protocol_id") == self.id:
             return True
         stored = result.get("protocol")
         if not isinstance(stored, dict) or "seeds" not in stored:
             return False
-        now = _id_fields(self.protocol)
-        return _digest({**stored, "seeds": now["seeds"]}) == self.id
+        with_its_seeds = dataclasses.replace(self.protocol, seeds=tuple(stored["seeds"]))
+        return protocol_id(with_its_seeds) == result.get("protocol_id")
 
     def save(self, run: str, result: dict, episodes: list[dict] = ()) -> dict:
         """Write a finished run's results (and its episodes' records first: a results file
