@@ -5,8 +5,8 @@ import pytest
 import torch
 from helpers import make_sample, randomise_spatial_embedding, small_model
 
-from fourdvla.hardware import runtime_dtype
 from fourdvla.geometry import intrinsics_from_fov, look_at, patch_points, resize_intrinsics
+from fourdvla.hardware import runtime_dtype
 from fourdvla.model import BACKBONES, FourDVLA, FourDVLAConfig, Sample, action_loss
 from fourdvla.model.processor import IMAGENET_MEAN
 from fourdvla.normalize import ActionNormalizer, ActionStatistics
