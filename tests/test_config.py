@@ -82,7 +82,7 @@ def test_help_shows_every_recipe_and_model_field_with_the_recipes_values(capsys)
     # The chosen recipe's values are the defaults shown, each field with its docstring.
     assert "Global batch (all processes and accumulation steps together). (default: 128)" in shown
     assert "--model.current-size INT INT" in shown and "(default: 448 448)" in shown
-    assert "temporal window n in frames" in shown  # FourDVLAConfig's own docstring
+    assert "temporal window n: the frames t" in shown  # FourDVLAConfig's own docstring
     assert "--resume " in shown and "--allow-changed-config " in shown and "--plan " in shown
 
 
@@ -419,3 +419,15 @@ def test_plan_command_prints_the_table(capsys):
     assert memory_plan(get_recipe("demo-cpu"))[0].parameters == int(
         out.split("parameters ")[1].split(":")[0].replace(",", "")
     )
+
+
+def test_every_model_field_has_help_of_its_own():
+    from fourdvla.model.configuration import FourDVLAConfig
+    from fourdvla.train.recipes import BACKBONE_FIELDS, _config_docs
+
+    docs = _config_docs()
+    shown = [f.name for f in dataclasses.fields(FourDVLAConfig) if f.name not in BACKBONE_FIELDS]
+    assert all(docs[name] for name in shown)
+    pairs = [("current_size", "history_size"), ("window", "num_frames"), ("chunk", "head_hidden")]
+    pairs += [("lambda_d", "direction_eps"), ("diffusion_steps", "diffusion_inference_steps")]
+    assert all(docs[a] != docs[b] for a, b in pairs)

@@ -1,4 +1,4 @@
-"""The policy server probed as an attacker on the same machine would (issue 15, items 1-11):
+"""The policy server probed as an attacker on the same machine would (items 1-11 below):
 each test makes the attack on loopback and checks that it is refused or contained, and that
 the other robots never notice."""
 
@@ -19,29 +19,14 @@ import msgpack
 import numpy as np
 import pytest
 from helpers import small_model
-from served import Served, free_port
+from served import Gate, Served, actions, free_port
 
 from fourdvla.client import PolicyClient
 from fourdvla.model.tokenizer import IM_END, IM_START
 from fourdvla.policy import FourDVLAPolicy
 from fourdvla.serve import wire
-from fourdvla.serve.batcher import Batcher, model_thread
+from fourdvla.serve.batcher import Batcher
 from fourdvla.serve.config import ServeConfig, read_api_key
-
-
-class Gate:
-    """Holds the model thread (a stuck GPU, say) until ``open``."""
-
-    def __init__(self):
-        self.executor = model_thread()
-        self._event = threading.Event()
-
-    def close(self):
-        self._event.clear()
-        self.executor.submit(self._event.wait)
-
-    def open(self):
-        self._event.set()
 
 
 @pytest.fixture(scope="module")
@@ -62,11 +47,6 @@ def expected(model, stream):
     """The in-process actions of the stream, one episode."""
     policy = FourDVLAPolicy(model)
     return [policy.step(o) for o in stream]
-
-
-def actions(reply: httpx.Response) -> np.ndarray:
-    assert reply.status_code == 200, reply.text
-    return json_numpy.loads(reply.content)["actions"]
 
 
 # 1. One client breaks other robots' steps.
@@ -223,15 +203,24 @@ def test_a_chunked_body_is_refused_once_over_the_limit(model):
         Served(model, max_message_bytes=1 << 20) as served,
         socket.create_connection(("127.0.0.1", served.config.port)) as sock,
     ):
+        # The server answers and closes while the body is still coming, so the reply is read as
+        # it arrives (in a thread), before the reset that the unread rest of the body causes.
+        sock.settimeout(10)
+        reply = []
+        reader = threading.Thread(target=lambda: reply.append(sock.recv(4096)))
+        reader.start()
         sock.sendall(
             b"POST /act HTTP/1.1\r\nHost: 127.0.0.1\r\nTransfer-Encoding: chunked\r\n"
             b"Content-Type: application/json\r\n\r\n"
         )
         chunk = b"%x\r\n" % (64 << 10) + b" " * (64 << 10) + b"\r\n"
-        for _ in range(32):  # 2 MiB, and the body never ends
-            sock.sendall(chunk)
-        sock.settimeout(5)
-        assert sock.recv(4096).startswith(b"HTTP/1.1 413")
+        try:
+            for _ in range(32):  # 2 MiB, and the body never ends
+                sock.sendall(chunk)
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # refused mid-body, as it should be
+        reader.join(10)
+        assert reply and reply[0].startswith(b"HTTP/1.1 413")
 
 
 # 5. HTTP sessions and their owners.
@@ -466,7 +455,7 @@ def test_sigterm_answers_the_steps_in_flight(model, stream, expected, tmp_path):
     model.save_pretrained(tmp_path / "ckpt")
     port = free_port()
     command = [sys.executable, "-m", "fourdvla.cli", "serve", str(tmp_path / "ckpt")]
-    grace = ("--shutdown-grace", "60")
+    grace = ("--shutdown-grace-s", "60")
     process = subprocess.Popen(
         [*command, "--port", str(port), "--max-wait-ms", "1500", "--max-batch", "4", *grace],
         stdout=subprocess.DEVNULL,
@@ -515,13 +504,14 @@ def test_no_api_documentation_and_no_key_in_sight(model, tmp_path, monkeypatch):
         for path in ("/docs", "/redoc", "/openapi.json"):
             assert httpx.get(served.url + path).status_code == 404
     assert "s3cret" not in repr(ServeConfig(api_key="s3cret"))
-    from fourdvla.cli.parser import build_parser
+    from fourdvla.cli import COMMANDS, parse_options
 
+    serve = next(c for c in COMMANDS if c.words == ("serve",))
     with pytest.raises(SystemExit):  # a key on the command line shows in ps
-        build_parser().parse_args(["serve", "ckpt", "--api-key", "s3cret"])
+        parse_options(serve, ["ckpt", "--api-key", "s3cret"])
     key_file = tmp_path / "key"
     key_file.write_text("s3cret\n")
-    args = build_parser().parse_args(["serve", "ckpt", "--api-key-file", str(key_file)])
+    args = parse_options(serve, ["ckpt", "--api-key-file", str(key_file)])
     assert read_api_key(args.api_key_file) == "s3cret"
     monkeypatch.setenv("FOURDVLA_API_KEY", "from-env")
     assert read_api_key(None) == "from-env"

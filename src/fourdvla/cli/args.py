@@ -1,13 +1,19 @@
-"""Reading argument values: index lists, comma-separated names, MV-Bench rig views, the
-backend."""
+"""Reading argument values: index lists, comma-separated names, MV-Bench rig views; the
+options of where the workers run (``--backend``)."""
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass
+from typing import Literal
 
 from fourdvla.jobs import Backend
 from fourdvla.sim.cameras import TEST_AZIMUTHS, TRAIN_AZIMUTHS
 from fourdvla.sim.env import RENDER_MODES
+
+# fourdvla.sim.env.RENDER_MODES' names, as the options' type (a test keeps the two equal).
+RenderName = Literal["libero", "no-msaa", "fast"]
+# fourdvla.jobs.BACKENDS, the same way.
+BackendName = Literal["local", "ray"]
 
 RIG_VIEWS = {
     "none": (),
@@ -48,7 +54,7 @@ def rig_azimuths(text: str) -> tuple[int, ...]:
     return tuple(RIG_VIEWS[text]) if text in RIG_VIEWS else tuple(parse_indices(text))
 
 
-def recording(args: argparse.Namespace) -> dict:
+def recording(args) -> dict:
     """The options ``sim record`` and ``data libero-render`` share: what to render, how large,
     and whether to keep episodes that fail the task."""
     return {
@@ -60,12 +66,40 @@ def recording(args: argparse.Namespace) -> dict:
     }
 
 
-def backend(args: argparse.Namespace) -> Backend:
-    """``--backend`` and its options: where the ``--workers`` run."""
+@dataclass(frozen=True)
+class Workers:
+    """Where the --workers run (``fourdvla.jobs.Backend``): the options of every command that
+    runs workers, a nested field without prefix, so the flags are --backend, --address, ..."""
+
+    backend: BackendName = "local"
+    """Where the --workers run: processes on this machine, or Ray actors on a cluster (the ray
+    extra; docs/cluster.md)."""
+    address: str = ""
+    """With --backend ray: the cluster, auto (the one this node belongs to), host:6379 or
+    ray://host:10001 (empty: a local Ray started for the run)."""
+    worker_cpus: float = 1.0
+    """With --backend ray: CPUs each worker asks for."""
+    retries: int = 2
+    """With --backend ray: times a job runs again after its worker died."""
+
+
+@dataclass(frozen=True)
+class EvalWorkers(Workers):
+    """``Workers`` with the evaluation's model placement."""
+
+    model_gpus: float | None = None
+    """With --backend ray: serve the model from one actor asking for this many GPUs (the
+    batched server), the simulators acting through it from CPU workers (None: each worker loads
+    the model)."""
+
+
+def backend(args) -> Backend:
+    """The options' ``pool`` (``Workers``) as a ``Backend``: where the ``--workers`` run."""
+    where = args.pool
     return Backend(
-        args.backend,
-        args.address,
-        cpus=args.worker_cpus,
-        retries=args.retries,
-        model_gpus=getattr(args, "model_gpus", None),
+        where.backend,
+        where.address,
+        cpus=where.worker_cpus,
+        retries=where.retries,
+        model_gpus=getattr(where, "model_gpus", None),
     )

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
-import argparse
 import importlib
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
-from fourdvla.cli.args import backend
+import tyro
+
+from fourdvla.cli.args import EvalWorkers, backend
 from fourdvla.demo import DemoSettings, run_demo
 from fourdvla.experiments import registry
 from fourdvla.experiments.common import LABELS
@@ -14,7 +17,41 @@ from fourdvla.experiments.probes import PROBES
 from fourdvla.jobs import session
 
 
-def demo_command(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class DemoOptions:
+    quick: bool = False
+    """A smoke run of a few minutes, into its own folder."""
+    out: str = ""
+    """Where the demo writes (default outputs/demo, or outputs/demo-quick with --quick)."""
+    workers: int = 2
+    """Simulator processes."""
+
+
+@dataclass(frozen=True)
+class ExperimentOptions:
+    name: tyro.conf.Positional[str]
+    """An experiment (`fourdvla experiment list` names them), `list`, or `queue` (every
+    experiment the driver runs, seed by seed, finished runs skipped)."""
+    out: str = ""
+    """Recordings, runs and evaluations (default: the experiment's folder under
+    outputs/experiments)."""
+    results: str = ""
+    """One JSON per finished run, then the summary, table and plots (default results/<name>)."""
+    workers: int = 2
+    """Simulator processes."""
+    quick: bool = False
+    """The smoke run of a few minutes, into folders of its own."""
+    ablate: bool = False
+    """Also test each model without its input under study (3d: the spatial embedding;
+    history: the history frames): is that input used at all?"""
+    seeds: str = ""
+    """Comma-separated: run only these of the protocol's seeds now (default: all)."""
+    report: bool = False
+    """Summarise the finished runs only; run nothing."""
+    pool: Annotated[EvalWorkers, tyro.conf.arg(name="")] = field(default_factory=EvalWorkers)
+
+
+def demo_command(args: DemoOptions) -> int:
     """Scripted demonstrations -> train the tiny 4D-VLA with and without its spatial tokens ->
     closed-loop success of both from the six MV-Bench training views, on this CPU."""
     changes = {"workers": args.workers, **({"out": args.out} if args.out else {})}
@@ -23,7 +60,8 @@ def demo_command(args: argparse.Namespace) -> int:
     arms = results["arms"]
     episodes = arms["rgb"]["episodes"]
     print(
-        f"demo: MV-Bench in-view, training seed {results['training_seed']}, {episodes} "
+        f"demo: MV-Bench in-view (fast render mode), training seed {results['training_seed']}, "
+        f"{episodes} "
         f"held-out episodes per model (closed loop, from the {len(results['view_azimuths_deg'])} "
         "training views):"
     )
@@ -33,6 +71,12 @@ def demo_command(args: argparse.Namespace) -> int:
             f"  {LABELS[arm]:<28} {cells['successes']}/{cells['episodes']} = "
             f"{cells['pc_success']:.0f}% (95% interval {low:.0f}-{high:.0f}%)"
         )
+    overlap = results["intervals_overlap"]
+    print(
+        "one training seed is one draw (its randomness and this CPU's arithmetic): the intervals "
+        + ("overlap, so this draw alone does not separate the arms" if overlap else "are apart")
+        + "; the experiments' seed-level tests are in docs/results.md"
+    )
     print(
         f"report: {settings.out}/report (record {results['record_s']:.0f} s, this run "
         f"{results['total_s']:.0f} s)"
@@ -40,7 +84,7 @@ def demo_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def experiment_command(args: argparse.Namespace) -> int:
+def experiment_command(args: ExperimentOptions) -> int:
     """The paper's experiments, resumable run by run (``fourdvla.experiments.registry``);
     ``list`` names them, ``queue`` runs the driver's."""
     if args.name == "list":
@@ -76,7 +120,7 @@ def experiment_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def queue_command(args: argparse.Namespace) -> int:
+def queue_command(args: ExperimentOptions) -> int:
     """Every experiment the driver runs, in its order, one seed at a time (a run cut off
     leaves whole seeds); finished runs are skipped."""
     where = backend(args)
@@ -97,9 +141,10 @@ def queue_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def probe_command(args: argparse.Namespace) -> int:
+def probe_command(argv: list[str]) -> int:
     """A probe of trained runs (``fourdvla.experiments.probes``), its options its own."""
-    if args.name not in PROBES:
-        raise ValueError(f"probe: unknown {args.name!r}; choose from {', '.join(PROBES)}")
-    importlib.import_module(f"fourdvla.experiments.probes.{args.name}").main(args.args)
+    if not argv or argv[0] not in PROBES:
+        named = argv[0] if argv else ""
+        raise ValueError(f"probe: unknown {named!r}; choose from {', '.join(PROBES)}")
+    importlib.import_module(f"fourdvla.experiments.probes.{argv[0]}").main(argv[1:])
     return 0
