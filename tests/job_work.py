@@ -55,10 +55,9 @@ def two_rows(job, resources):
 
 
 def wait_for(job, resources, folder):
-    """Job "first" returns only once job "second" has: the rows arrive in the other order."""
-    if job == "second":
-        (Path(folder) / "second").touch()
-    else:
+    """Job "first" returns only once job "second"'s row has reached the runner (its ``on_row``
+    leaves the file "second" in ``folder``): the rows arrive in the other order."""
+    if job == "first":
         deadline = time.time() + 60
         while not (Path(folder) / "second").exists() and time.time() < deadline:
             time.sleep(0.05)

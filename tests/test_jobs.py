@@ -20,12 +20,17 @@ def test_work_runs_in_spawned_workers_and_rows_keep_job_order():
 
 def test_rows_arriving_out_of_order_come_back_in_job_order(tmp_path):
     arrived = []
+
+    def on_row(r):
+        arrived.append(r)
+        (tmp_path / r["job"]).touch()  # "first" waits for this: it has not arrived before
+
     rows = run(
         partial(wait_for, folder=str(tmp_path)),
         ["first", "second"],
         workers=2,
         progress=False,
-        on_row=arrived.append,
+        on_row=on_row,
     )
     assert [r["job"] for r in arrived] == ["second", "first"]
     assert [r["job"] for r in rows] == ["first", "second"]
