@@ -1,5 +1,6 @@
-"""Jobs per minute through ``fourdvla.jobs.run``: the local pool against Ray on this machine, the
-same jobs on the same number of workers, paired round by round, and the overhead per job.
+"""Jobs per minute through ``fourdvla.jobs.run``, the local pool against Ray on this machine.
+
+The same jobs on the same number of workers, paired round by round, and the overhead per job.
 
 Two kinds of job: ``noop`` returns its row at once (what the runner itself costs a job) and
 ``spin`` does a fixed amount of CPU work, ``--job-ms`` long in this process before the rounds
@@ -81,11 +82,11 @@ def measure(work, sizes: tuple[int, int], workers: int, rounds: int) -> dict:
 
 def main() -> None:
     p = parser(__doc__)
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--workers", type=int, default=2, help="workers of every run")
     p.add_argument("--jobs", type=int, default=200, help="jobs of the large runs")
     p.add_argument("--jobs-small", type=int, default=20, help="jobs of the small runs")
     p.add_argument("--job-ms", type=float, default=50.0, help="a spin job's CPU time")
-    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--rounds", type=int, default=3, help="paired rounds of every run")
     args = p.parse_args()
     sizes = (args.jobs_small, args.jobs)
     loops = loops_for(args.job_ms)
