@@ -9,6 +9,9 @@ saves, measured side by side in one run.
    lights (diagnostic only: no mode drops them), the second half of the geoms.
 3. The fast mode's draw with llvmpipe's rasteriser on 1 and on 2 threads (``LP_NUM_THREADS``,
    read when the GL context starts, so each in its own process).
+4. What the reflections do to depth: the share of the view's pixels whose depth in the
+   ``no-msaa`` mode (reflections on) differs by more than 1 cm from the fast mode's, whose
+   depth is the ray cast's (``tests/test_render_mode.py``), at init states 0-4.
 
     python benchmarks/render_profile.py --out benchmarks/results/render_profile.json
 """
@@ -185,6 +188,18 @@ def threads(rounds: int) -> dict:
     return out
 
 
+def mirrored_depth(states=range(5)) -> dict[str, float]:
+    """Per init state, the % of pixels whose depth with reflections is off by over 1 cm."""
+    envs = {mode: make_env(mode) for mode in ("no-msaa", "fast")}
+    out = {}
+    for state in states:
+        depth = {m: env.reset(state)["cameras"][CAMERA]["depth"] for m, env in envs.items()}
+        out[str(state)] = 100 * float((np.abs(depth["no-msaa"] - depth["fast"]) > 0.01).mean())
+    for env in envs.values():
+        env.close()
+    return out
+
+
 def main() -> None:
     p = harness.parser(__doc__)
     p.add_argument("--rounds", type=int, default=20, help="renders of each alternative")
@@ -207,8 +222,12 @@ def main() -> None:
         print(f"  {name:<58} {ms:6.1f}  ({ms / base:.2f}x)")
     by_threads = threads(args.rounds)
     print("fast mode draw by llvmpipe threads, ms:", json.dumps(by_threads))
+    mirrored = mirrored_depth()
+    print("% of pixels whose depth the reflections move by over 1 cm, by init state:", mirrored)
     harness.write(
-        args.out, args, {"modes": by_mode, "scene": scene, "llvmpipe_threads": by_threads}
+        args.out,
+        args,
+        {"modes": by_mode, "scene": scene, "llvmpipe_threads": by_threads, "mirrored": mirrored},
     )
 
 
