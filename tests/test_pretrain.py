@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
 from fourdvla.data.store import EpisodeStore
-from fourdvla.experiments.common import store_path
+from fourdvla.experiments.common import record, store_of
 from fourdvla.experiments.pretrain import PretrainProtocol, run_pretrain
 from fourdvla.experiments.pretrain_report import goals
 from fourdvla.experiments.results import protocol_id
@@ -28,6 +28,7 @@ def quick(tmp_path_factory):
     return root, summary
 
 
+@pytest.mark.slow  # about five minutes: two pretrainings, four fine-tunings, 16 episodes
 def test_quick_pretrains_two_models_and_fine_tunes_four_arms(quick):
     root, summary = quick
     results, runs = root / "results", root / "out" / "runs"
@@ -74,9 +75,11 @@ def test_quick_pretrains_two_models_and_fine_tunes_four_arms(quick):
     assert "### Fine-tuned on 2 target demonstrations" in (results / "table.md").read_text()
 
 
-def test_the_corpus_is_drawn_around_each_scene_in_the_fast_mode(quick):
-    root, _ = quick
-    store = EpisodeStore(store_path(root / "out", PretrainProtocol.quick().corpus))
+def test_the_corpus_is_drawn_around_each_scene_in_the_fast_mode(tmp_path):
+    corpus = PretrainProtocol.quick().corpus
+    store_dir = store_of(tmp_path, corpus)
+    record(corpus, store_dir, workers=0, progress=False)
+    store = EpisodeStore(store_dir)
     assert set(store.index) == {"libero_spatial_task01_init00", "libero_object_task00_init00"}
     for name in store.index:
         with store.open(name) as reader:
