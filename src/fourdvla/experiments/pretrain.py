@@ -127,12 +127,14 @@ class PretrainProtocol:
     render mode), fine-tuned from the first ``demos`` of its trajectories with ``finetune``;
     the test from the training views, the ``dose_views`` (5 and 10 degrees from a training view)
     and the ``cross_views`` (MV-Bench's test views, 15 and 30 degrees); the seeds. Every seed
-    pretrains its own two models; the arms of a seed share their initial weights."""
+    pretrains its own two models; the arms of a seed share their initial weights. Fine-tuning
+    from 10 demonstrations as well as 40 doubles the fine-tuning and the test, past the budget
+    of about 10 CPU-hours (docs/results.md), so ``demos`` is 40 alone."""
 
     corpus: Corpus = field(default_factory=Corpus)
     pretraining: Pretraining = field(default_factory=Pretraining)
     target: Recording = field(default_factory=_fast_target)
-    demos: tuple[int, ...] = (40, 10)
+    demos: tuple[int, ...] = (40,)
     finetune: Training = field(default_factory=Training)
     evaluation: Evaluation = field(default_factory=Evaluation)
     dose_views: tuple[int, ...] = (5, 65, 125, 10, 70, 130)
