@@ -138,3 +138,23 @@ def test_the_protocol_offsets_and_goals():
     cells["scratch-3d"]["in_view"] = cell([15, 16, 15])  # 3D from scratch as good: 1 and 4 fail
     met = {name.split()[0]: result["met"] for name, result in goals(cells).items()}
     assert met == {"1": False, "2": True, "3": True, "4": False}
+
+
+def test_the_pilot_report_reads_the_finished_runs_loss_curves(tmp_path):
+    from fourdvla.experiments.pretrain import PilotProtocol, pilot_report
+    from fourdvla.experiments.results import ResultsFolder
+
+    protocol = PilotProtocol()
+    steps = list(range(10, 2001, 10))
+    losses = {"step": steps, "loss": [2.0 - s / 2000 for s in steps]}
+    ResultsFolder(tmp_path, protocol, "pretrain-pilot").save(
+        "tiny-rgb_seed100", {"preset": "tiny", "arm": "rgb", "losses": losses}
+    )
+    summary = pilot_report(protocol, tmp_path)
+    assert not summary["complete"] and summary["final_loss"] == {"tiny-rgb": 1.0}
+    rows = (tmp_path / "table.md").read_text().splitlines()
+    assert rows[0] == "| run | step 1000 | step 2000 |"
+    # each mark is the mean loss of the hundred steps up to it
+    at = [np.mean([2.0 - s / 2000 for s in range(m - 90, m + 1, 10)]) for m in (1000, 2000)]
+    assert rows[2] == f"| tiny-rgb | {at[0]:.3f} | {at[1]:.3f} |"
+    assert (tmp_path / "pilot_loss.png").stat().st_size > 1000

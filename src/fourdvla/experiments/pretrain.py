@@ -350,7 +350,7 @@ def pilot_report(protocol: PilotProtocol, results: str | Path) -> dict:
     """``pilot_loss.png`` and ``table.md`` (each run's loss at every 1000th step) from the
     finished pilot runs."""
     folder = ResultsFolder(results, protocol, "pretrain-pilot")
-    runs = {f"{p}-{a}": folder.load(f"{p}-{a}_seed{protocol.seed}") for p, a in protocol.runs}
+    runs = {f"{p}-{a}": folder.load(f"{p}-{a}_seed{protocol.seed}") for p, a, _ in protocol.runs}
     curves = {name: run["losses"] for name, run in runs.items() if run is not None}
     folder.root.mkdir(parents=True, exist_ok=True)
     pilot_plot(curves, folder.root / "pilot_loss.png")
