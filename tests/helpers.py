@@ -79,6 +79,32 @@ FAST = [
 ]
 
 
+def chunked_checkpoint(path) -> FourDVLA:
+    """A model predicting chunks of 3 with history, saved at ``path``: executing its chunks
+    exercises ``observe`` as well as ``act``."""
+    model = small_model(views=("agentview",), chunk=3)
+    randomise_spatial_embedding(model)
+    model.save_pretrained(path)
+    return model
+
+
+class Logged:
+    """A policy that keeps the actions it returns."""
+
+    def __init__(self, policy):
+        self.policy, self.actions = policy, []
+
+    def reset(self):
+        self.policy.reset()
+
+    def wants_observation(self):
+        return self.policy.wants_observation()
+
+    def act(self, observation):
+        self.actions.append(self.policy.act(observation))
+        return self.actions[-1]
+
+
 def cli(*args, torchrun=False):
     prefix = [sys.executable, "-m", "fourdvla.cli"]
     if torchrun:

@@ -12,7 +12,7 @@ import pytest
 
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
-from helpers import randomise_spatial_embedding, small_model
+from helpers import Logged, chunked_checkpoint
 
 from fourdvla.eval import EvalSettings, evaluate_libero
 from fourdvla.eval.batched import ModelHost, hosted_policy
@@ -21,31 +21,10 @@ from fourdvla.policy import FourDVLAPolicy
 from fourdvla.sim.env import LiberoEnv
 
 
-class Logged:
-    """A policy that keeps the actions it returns."""
-
-    def __init__(self, policy):
-        self.policy, self.actions = policy, []
-
-    def reset(self):
-        self.policy.reset()
-
-    def wants_observation(self):
-        return self.policy.wants_observation()
-
-    def act(self, observation):
-        self.actions.append(self.policy.act(observation))
-        return self.actions[-1]
-
-
 @pytest.fixture(scope="module")
 def chunked(tmp_path_factory):
-    """A model predicting chunks of 3 with history, so executing them exercises ``observe``."""
     path = tmp_path_factory.mktemp("ckpt") / "model"
-    model = small_model(views=("agentview",), chunk=3)
-    randomise_spatial_embedding(model)
-    model.save_pretrained(path)
-    return model, path
+    return chunked_checkpoint(path), path
 
 
 def test_a_hosted_policy_acts_as_the_policy_in_process(chunked):

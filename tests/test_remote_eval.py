@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
-from helpers import randomise_spatial_embedding, small_model
+from helpers import Logged, chunked_checkpoint, small_model
 from served import Served
 
 from fourdvla.cli import main
@@ -25,31 +25,10 @@ def served_checkpoint(model, checkpoint) -> Served:
     return Served(model, about=about)
 
 
-class Logged:
-    """A policy that keeps the actions it returns."""
-
-    def __init__(self, policy):
-        self.policy, self.actions = policy, []
-
-    def reset(self):
-        self.policy.reset()
-
-    def wants_observation(self):
-        return self.policy.wants_observation()
-
-    def act(self, observation):
-        self.actions.append(self.policy.act(observation))
-        return self.actions[-1]
-
-
 @pytest.fixture(scope="module")
 def chunked(tmp_path_factory):
-    """A model predicting chunks of 3, so executing them exercises ``observe`` too."""
     path = tmp_path_factory.mktemp("ckpt") / "model"
-    model = small_model(views=("agentview",), chunk=3)
-    randomise_spatial_embedding(model)
-    model.save_pretrained(path)
-    return model, path
+    return chunked_checkpoint(path), path
 
 
 def test_in_process_and_through_the_server_act_alike(chunked):
