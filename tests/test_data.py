@@ -6,7 +6,7 @@ import pytest
 import torch
 from helpers import make_episode, small_model
 
-from fourdvla.data.dataset import EpisodeDataset
+from fourdvla.data.dataset import EpisodeDataset, max_open_files
 from fourdvla.data.episode import EpisodeError, EpisodeReader
 from fourdvla.data.store import EpisodeStore
 from fourdvla.geometry import backproject, crop_box, look_at
@@ -288,6 +288,21 @@ def test_dataloader_workers_agree_and_feed_the_model(store):
         assert torch.equal(x.history_offsets, y.history_offsets)
     out = model(serial[3])
     assert torch.isfinite(out.loss)
+
+
+def test_dataset_keeps_at_most_open_files_readers_and_reads_the_same(store):
+    model = small_model(views=("agentview", "wrist"), window=5, num_frames=3)
+    full = EpisodeDataset(store, model.processor, augment=True)
+    one = EpisodeDataset(store, model.processor, augment=True, open_files=1)
+    order = [0, 20, 9, 1, 21, 10, 2]  # ep0, ep2, ep1, ... : every read past the first reopens
+    for index in order:
+        x, y = full[index], one[index]
+        assert torch.equal(x.current[0].pixels, y.current[0].pixels)
+        assert torch.equal(x.current[0].points, y.current[0].points)
+        assert x.history_offsets == y.history_offsets
+        assert len(one._readers) == 1
+    assert len(full._readers) == 3
+    assert 16 <= max_open_files() <= 1024
 
 
 def test_dataset_skips_bad_episodes(store):

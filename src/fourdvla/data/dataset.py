@@ -26,6 +26,7 @@ Without augmentation the processor takes the centre box, as at inference.
 
 from __future__ import annotations
 
+import resource
 from collections import OrderedDict
 from collections.abc import Sequence
 
@@ -40,7 +41,17 @@ from fourdvla.model.processor import FourDVLAProcessor, Sample
 from fourdvla.normalize import ActionNormalizer, ActionStatistics
 from fourdvla.sampling import history_offsets
 
-MAX_OPEN_FILES = 64
+
+def max_open_files() -> int:
+    """Readers one process keeps open: half its file-descriptor limit (a per-process limit, so
+    each loader worker has its own), at most 1024. Enough to keep a pretraining corpus's every
+    episode open: a reader evicted and reopened costs the file's header read and checks, which
+    was most of a sample's loading time with 64 readers over the 189 episodes of the pretraining
+    corpus (``benchmarks/loader_throughput.py --open-files``)."""
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft == resource.RLIM_INFINITY:
+        return 1024
+    return max(16, min(1024, soft // 2))
 
 
 class EpisodeDataset(torch.utils.data.Dataset):
@@ -58,6 +69,8 @@ class EpisodeDataset(torch.utils.data.Dataset):
             name); each one an episode has is a source of samples.
         chaos: a random robot frame per (episode, camera) source (None: the data's own frame);
             needs the episodes' ``action_rotation`` metadata.
+        open_files: episode files each process keeps open, least recently read closed first
+            (default ``max_open_files()``).
 
     Episodes that lack a configured view (or every camera of the pool) or fail to open are
     skipped and listed in ``self.skipped`` as (name, reason). ``self.sources`` lists the
@@ -74,6 +87,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         seed: int = 0,
         view_pool: Sequence[str] | None = None,
         chaos: FrameChaos | None = None,
+        open_files: int | None = None,
     ):
         self.store = store if isinstance(store, EpisodeStore) else EpisodeStore(store)
         self.processor = processor
@@ -90,6 +104,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
             raise ValueError("chaos: not supported for a model that reads the state (proprio)")
         self.chaos = chaos
         self._readers: OrderedDict[str, EpisodeReader] = OrderedDict()
+        self._max_open = open_files or max_open_files()
         self.skipped: list[tuple[str, str]] = []
         self.episodes: list[str] = []
         self._metadata: dict[str, dict] = {}
@@ -208,7 +223,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         if name in self._readers:
             self._readers.move_to_end(name)
             return self._readers[name]
-        if len(self._readers) >= MAX_OPEN_FILES:
+        if len(self._readers) >= self._max_open:
             _, oldest = self._readers.popitem(last=False)
             oldest.close()
         self._readers[name] = self.store.open(name)

@@ -219,6 +219,7 @@ class EpisodeReader:
         if "proprio" in f and not np.isfinite(f["proprio"][:]).all():
             raise EpisodeError(f"{self.path}: proprio must be finite")
         self._calibration = {}
+        self._images = {}
         for name in self.cameras:
             g = f[f"cameras/{name}"]
             fields = (f"{self.path}: cameras/{name}/K", f"{self.path}: cameras/{name}/cam_to_base")
@@ -234,11 +235,14 @@ class EpisodeReader:
 
     def frame(self, camera: str, t: int) -> dict[str, np.ndarray]:
         """Camera ``camera`` at step ``t`` in the observation contract's form."""
-        g = self._file[f"cameras/{camera}"]
+        if camera not in self._images:  # h5py's path lookup costs as much as a small read
+            g = self._file[f"cameras/{camera}"]
+            self._images[camera] = g["rgb"], g["depth"]
+        rgb, depth = self._images[camera]
         K, pose = self._calibration[camera]
         return {
-            "rgb": g["rgb"][t],
-            "depth": decode_depth(g["depth"][t]),
+            "rgb": rgb[t],
+            "depth": decode_depth(depth[t]),
             "K": K[t].copy(),
             "cam_to_base": pose[t].copy(),
         }
