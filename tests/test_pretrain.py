@@ -150,11 +150,16 @@ def test_the_pilot_report_reads_the_finished_runs_loss_curves(tmp_path):
     ResultsFolder(tmp_path, protocol, "pretrain-pilot").save(
         "tiny-rgb_seed100", {"preset": "tiny", "arm": "rgb", "losses": losses}
     )
+    short = {"step": steps[:100], "loss": losses["loss"][:100]}  # to step 1000 only
+    ResultsFolder(tmp_path, protocol, "pretrain-pilot").save(
+        "small-3d_seed100", {"preset": "small", "arm": "3d", "losses": short}
+    )
     summary = pilot_report(protocol, tmp_path)
-    assert not summary["complete"] and summary["final_loss"] == {"tiny-rgb": 1.0}
+    assert not summary["complete"] and summary["final_loss"]["tiny-rgb"] == 1.0
     rows = (tmp_path / "table.md").read_text().splitlines()
     assert rows[0] == "| run | step 1000 | step 2000 |"
     # each mark is the mean loss of the hundred steps up to it
     at = [np.mean([2.0 - s / 2000 for s in range(m - 90, m + 1, 10)]) for m in (1000, 2000)]
     assert rows[2] == f"| tiny-rgb | {at[0]:.3f} | {at[1]:.3f} |"
+    assert rows[3] == f"| small-3d | {at[0]:.3f} | - |"
     assert (tmp_path / "pilot_loss.png").stat().st_size > 1000

@@ -362,7 +362,8 @@ def pilot_report(protocol: PilotProtocol, results: str | Path) -> dict:
 
 
 def pilot_table(curves: dict[str, dict]) -> str:
-    """Each pilot run's loss, the mean of the ten logged steps up to every 1000th."""
+    """Each pilot run's loss, the mean of the logged steps of the hundred up to every 1000th
+    ("-" past the run's last step)."""
     marks = sorted({s for c in curves.values() for s in c["step"] if s % 1000 == 0})
     lines = [
         "| run | " + " | ".join(f"step {m}" for m in marks) + " |",
@@ -370,7 +371,9 @@ def pilot_table(curves: dict[str, dict]) -> str:
     ]
     for name, curve in curves.items():
         step, loss = np.array(curve["step"]), np.array(curve["loss"])
-        cells = [f"{loss[(step > m - 100) & (step <= m)].mean():.3f}" for m in marks]
+        windows = [(step > m - 100) & (step <= m) for m in marks]
+        # A run shorter than another has no steps at the later marks.
+        cells = [f"{loss[w].mean():.3f}" if w.any() else "-" for w in windows]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
