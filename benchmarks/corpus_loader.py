@@ -23,41 +23,14 @@ from pathlib import Path
 import harness
 import numpy as np
 import torch
+from loader_throughput import build_store
 
 from fourdvla.data.chaos import FrameChaos
 from fourdvla.data.dataset import EpisodeDataset, max_open_files
-from fourdvla.data.episode import Episode
 from fourdvla.data.store import EpisodeStore
 from fourdvla.model import FourDVLA
-from fourdvla.synthetic import synthetic_episode
 
 CAMERAS = ("view_a", "view_b", "view_c")
-
-
-def build_store(root: Path, episodes: int, steps: int) -> EpisodeStore:
-    """``episodes`` episodes of ``steps`` frames from three cameras (one rendering reused: the
-    content does not change the loading cost)."""
-    observations = synthetic_episode(steps=steps, size=(128, 128), views=("agentview",))
-    camera = {
-        key: np.stack([o["cameras"]["agentview"][key] for o in observations])
-        for key in ("rgb", "depth", "K", "cam_to_base")
-    }
-    store = EpisodeStore(root, create=True)
-    rng = np.random.default_rng(0)
-    for e in range(episodes):
-        actions = rng.normal(0, 0.3, (steps, 7)).astype(np.float32)
-        actions[:, 6] = rng.integers(0, 2, steps)
-        store.write(
-            f"ep{e:03d}",
-            Episode(
-                observations[0]["instruction"],
-                actions,
-                dict.fromkeys(CAMERAS, camera),
-                np.arange(steps) / 20.0,
-                metadata={"action_rotation": "rotvec"},
-            ),
-        )
-    return store
 
 
 def samples_per_s(store: EpisodeStore, open_files: int, samples: int) -> float:
@@ -93,7 +66,7 @@ def main() -> None:
         store = (
             EpisodeStore(args.store)
             if args.store
-            else build_store(Path(root), args.episodes, args.steps)
+            else build_store(Path(root), args.episodes, args.steps, (128, 128), CAMERAS)
         )
         default = max_open_files()
         rates = {n: samples_per_s(store, n, args.samples) for n in (64, default)}

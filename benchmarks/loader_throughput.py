@@ -31,10 +31,17 @@ from fourdvla.synthetic import synthetic_episode
 RECIPE = {"current_size": (448, 448), "history_size": (224, 224), "window": 20, "num_frames": 6}
 
 
-def build_store(root: Path, episodes: int, steps: int) -> EpisodeStore:
-    """``episodes`` episodes of ``steps`` frames (rendered once and reused: the content does not
-    change the loading cost)."""
-    observations = synthetic_episode(steps=steps, size=(448, 448), views=("agentview",))
+def build_store(
+    root: Path,
+    episodes: int,
+    steps: int,
+    size: tuple[int, int] = (448, 448),
+    cameras: tuple[str, ...] = ("agentview",),
+) -> EpisodeStore:
+    """``episodes`` episodes of ``steps`` frames at ``size`` from each of ``cameras`` (one
+    rendering reused for every camera and episode: the content does not change the loading
+    cost). Actions are axis-angle deltas (``action_rotation`` "rotvec"), so chaos can move them."""
+    observations = synthetic_episode(steps=steps, size=size, views=("agentview",))
     camera = {
         key: np.stack([o["cameras"]["agentview"][key] for o in observations])
         for key in ("rgb", "depth", "K", "cam_to_base")
@@ -49,8 +56,9 @@ def build_store(root: Path, episodes: int, steps: int) -> EpisodeStore:
             Episode(
                 observations[0]["instruction"],
                 actions,
-                {"agentview": camera},
+                dict.fromkeys(cameras, camera),
                 np.arange(steps) / 20.0,
+                metadata={"action_rotation": "rotvec"},
             ),
         )
     return store

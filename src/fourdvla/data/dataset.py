@@ -45,9 +45,9 @@ from fourdvla.sampling import history_offsets
 def max_open_files() -> int:
     """Readers one process keeps open: half its file-descriptor limit (a per-process limit, so
     each loader worker has its own), at most 1024. Enough to keep a pretraining corpus's every
-    episode open: a reader evicted and reopened costs the file's header read and checks, which
-    was most of a sample's loading time with 64 readers over the 189 episodes of the pretraining
-    corpus (``benchmarks/loader_throughput.py --open-files``)."""
+    episode open: a reader evicted and reopened costs the file's header read and checks, about
+    a tenth of the loading time with 64 readers over the 189 episodes of the pretraining corpus
+    read in random order (``benchmarks/corpus_loader.py``)."""
     soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
     if soft == resource.RLIM_INFINITY:
         return 1024
