@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("libero.libero", reason="needs the sim extra")
 
-from helpers import randomise_spatial_embedding, small_model
+from helpers import Logged, randomise_spatial_embedding, small_model
 
 from fourdvla.cli import main
 from fourdvla.eval import evaluate_libero, evaluate_mvbench
@@ -192,21 +192,11 @@ def test_chunks_executed_open_loop(tmp_path):
     assert info["protocol"]["chunk_execution"].startswith("first 3 action(s)")
 
 
-class EveryFrame:
-    """A policy that asks for every frame (as before frames nobody reads were skipped)."""
-
-    def __init__(self, policy):
-        self.policy, self.actions = policy, []
-
-    def reset(self):
-        self.policy.reset()
+class EveryFrame(Logged):
+    """A logged policy that asks for every frame (as before frames nobody reads were skipped)."""
 
     def wants_observation(self):
         return True
-
-    def act(self, observation):
-        self.actions.append(self.policy.act(observation))
-        return self.actions[-1]
 
 
 class Renders:
