@@ -75,6 +75,38 @@ def test_quick_pretrains_two_models_and_fine_tunes_four_arms(quick):
     assert "### Fine-tuned on 2 target demonstrations" in (results / "table.md").read_text()
 
 
+@pytest.mark.slow  # about a minute: two more pretrainings of four steps, one arm again
+def test_a_fresh_machine_pretrains_again_to_the_recorded_weights(quick):
+    """Results are committed and checkpoints are not: a fine-tuned arm whose pretrained model
+    is missing pretrains it again, and goes on only with the weights the results record."""
+    import shutil
+
+    from fourdvla.experiments.pretrain import pretrain_run
+    from fourdvla.experiments.results import ResultsFolder
+
+    root, _ = quick
+    protocol, results, out = PretrainProtocol.quick(), root / "results", root / "out"
+    recorded = json.loads((results / "pretrain-3d_seed0.json").read_text())
+    shutil.rmtree(out / "runs" / "pretrain-3d_seed0")
+    (results / "pretrained-3d_demos2_seed0.json").unlink()
+    run_pretrain(protocol, out, results, workers=0, progress=False)
+    assert (out / "runs" / "pretrain-3d_seed0" / "model" / "model.safetensors").exists()
+    assert json.loads((results / "pretrain-3d_seed0.json").read_text()) == recorded
+    assert (results / "pretrained-3d_demos2_seed0.json").exists()
+    # Without a fine-tuning to start, a finished pretraining is not run again.
+    shutil.rmtree(out / "runs" / "pretrain-rgb_seed0")
+    folder = ResultsFolder(results, protocol, "pretrain")
+    pretrain_run(protocol, folder, out, "rgb", 0, 0, False)
+    assert not (out / "runs" / "pretrain-rgb_seed0").exists()
+    # Other bits than the recorded ones stop the fine-tuning before it starts.
+    wrong = recorded | {"weights_sha256": "0" * 64}
+    (results / "pretrain-3d_seed0.json").write_text(json.dumps(wrong))
+    shutil.rmtree(out / "runs" / "pretrain-3d_seed0")
+    with pytest.raises(RuntimeError, match="not the recorded 0000"):
+        pretrain_run(protocol, folder, out, "3d", 0, 0, False, weights=True)
+    (results / "pretrain-3d_seed0.json").write_text(json.dumps(recorded))
+
+
 def test_the_corpus_is_drawn_around_each_scene_in_the_fast_mode(tmp_path):
     corpus = PretrainProtocol.quick().corpus
     store_dir = store_of(tmp_path, corpus)

@@ -242,19 +242,43 @@ def run_pretrain(
 
 
 def pretrain_run(
-    protocol, folder, out: Path, arm: str, seed: int, workers, progress, backend=LOCAL
+    protocol,
+    folder,
+    out: Path,
+    arm: str,
+    seed: int,
+    workers,
+    progress,
+    backend=LOCAL,
+    weights: bool = False,
 ) -> Path:
     """Pretrain one model on the corpus (recorded once), unless its results are in; returns
-    its run folder."""
+    its run folder. With ``weights`` (a fine-tuning starts from it), a finished run whose
+    model is not on this machine (results are committed, checkpoints are not) is pretrained
+    again and must come out with the recorded weights' sha256: a fine-tuned arm then starts
+    from the very model its pretraining results describe."""
     name = protocol.pretrain_name(arm, seed)
     run_dir = out / "runs" / name
-    if folder.load(name) is None:
-        store = store_of(out, protocol.corpus)
-        record(protocol.corpus, store, workers, progress, backend)
-        recipe = protocol.pretraining.recipe(protocol.corpus, arm, seed)
-        train_s = train_run(recipe, store, run_dir, progress)
-        facts = {"arm": arm, "seed": seed, "stage": "pretraining", "train_s": train_s}
-        folder.save(name, facts | training_facts(run_dir))
+    done = folder.load(name)
+    if done is not None and (not weights or (run_dir / "model" / "model.safetensors").exists()):
+        return run_dir
+    store = store_of(out, protocol.corpus)
+    record(protocol.corpus, store, workers, progress, backend)
+    recipe = protocol.pretraining.recipe(protocol.corpus, arm, seed)
+    train_s = train_run(recipe, store, run_dir, progress)
+    facts = training_facts(run_dir)
+    if done is None:
+        run = {"arm": arm, "seed": seed, "stage": "pretraining", "train_s": train_s}
+        folder.save(name, run | facts)
+    elif facts["weights_sha256"] != done["weights_sha256"]:
+        raise RuntimeError(
+            f"{name}: pretrained again here, its weights' sha256 is {facts['weights_sha256']}, "
+            f"not the recorded {done['weights_sha256']} (another CPU or library version "
+            f"computes other bits); {run_dir / 'model'} is a different model, so its fine-tuned "
+            f"arms would not start from the pretraining their results name: run on a machine "
+            f"like its 'training_machine', or move {folder.path(name)} aside with the "
+            f"fine-tuned arms that started from it and run them all again"
+        )
     return run_dir
 
 
@@ -271,7 +295,9 @@ def finetune_run(
     record(recording, store, workers, progress, backend)
     source = ""
     if init == "pretrained":
-        pretrained = pretrain_run(protocol, folder, out, arm, seed, workers, progress, backend)
+        pretrained = pretrain_run(
+            protocol, folder, out, arm, seed, workers, progress, backend, weights=True
+        )
         source = str(pretrained / "model")
     recipe = protocol.finetune_recipe(arm, seed, source)
     run_dir = out / "runs" / name
