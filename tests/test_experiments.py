@@ -76,6 +76,38 @@ def test_a_second_run_skips_finished_runs_and_refuses_another_protocol(quick):
         run_chaos(other, root / "out", results, workers=0, progress=False)
 
 
+HOLD = """
+import sys
+from pathlib import Path
+from fourdvla.experiments.common import claimed
+with claimed(Path(sys.argv[1]), sys.argv[2]) as ours:
+    print("held" if ours else "refused", flush=True)
+    sys.stdin.read()
+"""
+
+
+def test_a_run_another_driver_is_running_is_left_to_it(quick):
+    root, _ = quick
+    out, results = root / "out", root / "chaos"
+    path = results / "3d_level1_seed0.json"
+    finished = json.loads(path.read_text())
+    path.unlink()
+    command = [sys.executable, "-c", HOLD, str(out), "3d_level1_seed0"]
+    holder = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        run_chaos(ChaosProtocol.quick(), out, results, workers=0, progress=False)
+        assert not path.exists()  # the other process's to write
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=60)
+    # Its lock went with it: the run is this driver's now (the same weights, tested again).
+    run_chaos(ChaosProtocol.quick(), out, results, workers=0, progress=False)
+    again = json.loads(path.read_text())
+    assert again["weights_sha256"] == finished["weights_sha256"]
+    assert again["per_view"] == finished["per_view"]
+
+
 def test_mvbench_quick_evaluates_training_and_test_views(quick):
     root, _ = quick
     results = root / "mvbench"

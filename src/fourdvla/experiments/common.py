@@ -12,10 +12,12 @@ be committed as they land so an experiment can finish on another machine.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -207,6 +209,25 @@ def shown_arms(arms, cells: dict) -> tuple[str, ...]:
     return (*arms, ABLATED) if ablated else tuple(arms)
 
 
+@contextmanager
+def claimed(out: Path, run: str, wait: bool = False) -> Iterator[bool]:
+    """Hold ``run``'s lock (a file under ``out/locks``) while it trains and is tested; yields
+    whether this process holds it. Drivers may run side by side on one machine: a second one
+    that reaches a run another is running is told so (False) and leaves it, or with ``wait``
+    (a run the caller depends on) waits for it, instead of training and testing it twice. The
+    lock dies with its process, so a killed driver leaves nothing to clean up."""
+    path = out / "locks" / f"{run}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            print(f"{run}: another process is running it, left to that one")
+            yield False
+            return
+        yield True
+
+
 def run_all(
     runs: list[Run],
     folder: ResultsFolder,
@@ -226,48 +247,58 @@ def run_all(
     results file. Recording and evaluation run over ``workers`` of ``backend`` (wrap the call
     in ``fourdvla.jobs.session`` to share one Ray connection); training runs here."""
     todo = [r for r in runs if folder.load(r.name) is None]
-    store = store_of(out, recording)
+    store, pool = store_of(out, recording), (workers, progress, backend)
     if todo:
         record(recording, store, workers, progress, backend)
     for run in todo:
-        run_dir = out / "runs" / run.train_dir
-        train_s = train_run(run.recipe, store, run_dir, progress)
-        counts, episodes = evaluate_run(
-            run_dir / "model",
-            out / "eval" / run.eval_dir,
-            run.azimuths,
-            recording,
-            evaluation,
-            workers,
-            progress,
-            backend,
-        )
-        facts = {**run.facts, "train_s": train_s, **training_facts(run_dir)}
-        folder.save(run.name, facts | counts, episodes)
-        on_result()
-        if progress:
-            print(f"{run.name}: {counts['successes']}/{counts['episodes']}")
+        with claimed(out, run.name) as ours:
+            if ours and folder.load(run.name) is None:  # not finished by another meanwhile
+                train_and_test(run, folder, store, recording, evaluation, out, *pool)
+                on_result()
     for run in runs if ablate else ():
-        if run.ablated is None or folder.load(run.ablated) is not None:
+        if run.ablated is None or folder.load(run.name) is None:  # left to another process
             continue
-        ablated_model = run.ablate(out / "runs" / run.train_dir / "model")
-        counts, episodes = evaluate_run(
-            ablated_model,
-            out / "eval" / f"{run.eval_dir}_{ablated_model.name.removeprefix('model_')}",
-            run.azimuths,
-            recording,
-            evaluation,
-            workers,
-            progress,
-            backend,
-        )
-        facts = {
-            **run.facts,
-            "arm": run.ablated_arm,
-            "weights_sha256": checkpoint_hash(ablated_model),
-        }
-        folder.save(run.ablated, facts | counts, episodes)
-        on_result()
+        with claimed(out, run.ablated) as ours:
+            if ours and folder.load(run.ablated) is None:
+                evaluate_ablated(run, folder, recording, evaluation, out, *pool)
+                on_result()
+
+
+def train_and_test(run: Run, folder, store, recording, evaluation, out, workers, progress, backend):
+    """Train one run and test it; write its results file."""
+    run_dir = out / "runs" / run.train_dir
+    train_s = train_run(run.recipe, store, run_dir, progress)
+    counts, episodes = evaluate_run(
+        run_dir / "model",
+        out / "eval" / run.eval_dir,
+        run.azimuths,
+        recording,
+        evaluation,
+        workers,
+        progress,
+        backend,
+    )
+    facts = {**run.facts, "train_s": train_s, **training_facts(run_dir)}
+    folder.save(run.name, facts | counts, episodes)
+    if progress:
+        print(f"{run.name}: {counts['successes']}/{counts['episodes']}")
+
+
+def evaluate_ablated(run: Run, folder, recording, evaluation, out, workers, progress, backend):
+    """Test a trained run's model with its spatial embedding removed; write its results."""
+    ablated_model = run.ablate(out / "runs" / run.train_dir / "model")
+    counts, episodes = evaluate_run(
+        ablated_model,
+        out / "eval" / f"{run.eval_dir}_{ablated_model.name.removeprefix('model_')}",
+        run.azimuths,
+        recording,
+        evaluation,
+        workers,
+        progress,
+        backend,
+    )
+    facts = {**run.facts, "arm": run.ablated_arm, "weights_sha256": checkpoint_hash(ablated_model)}
+    folder.save(run.ablated, facts | counts, episodes)
 
 
 def training_facts(run_dir: Path) -> dict:

@@ -34,6 +34,7 @@ from fourdvla.experiments.common import (
     Evaluation,
     Recording,
     Training,
+    claimed,
     evaluate_run,
     record,
     seeds_to_run,
@@ -259,26 +260,28 @@ def pretrain_run(
     from the very model its pretraining results describe."""
     name = protocol.pretrain_name(arm, seed)
     run_dir = out / "runs" / name
-    done = folder.load(name)
-    if done is not None and (not weights or (run_dir / "model" / "model.safetensors").exists()):
-        return run_dir
-    store = store_of(out, protocol.corpus)
-    record(protocol.corpus, store, workers, progress, backend)
-    recipe = protocol.pretraining.recipe(protocol.corpus, arm, seed)
-    train_s = train_run(recipe, store, run_dir, progress)
-    facts = training_facts(run_dir)
-    if done is None:
-        run = {"arm": arm, "seed": seed, "stage": "pretraining", "train_s": train_s}
-        folder.save(name, run | facts)
-    elif facts["weights_sha256"] != done["weights_sha256"]:
-        raise RuntimeError(
-            f"{name}: pretrained again here, its weights' sha256 is {facts['weights_sha256']}, "
-            f"not the recorded {done['weights_sha256']} (another CPU or library version "
-            f"computes other bits); {run_dir / 'model'} is a different model, so its fine-tuned "
-            f"arms would not start from the pretraining their results name: run on a machine "
-            f"like its 'training_machine', or move {folder.path(name)} aside with the "
-            f"fine-tuned arms that started from it and run them all again"
-        )
+    with claimed(out, name, wait=True):  # a fine-tuning waits for the pretraining it starts from
+        done = folder.load(name)
+        if done is not None and (not weights or (run_dir / "model" / "model.safetensors").exists()):
+            return run_dir
+        store = store_of(out, protocol.corpus)
+        record(protocol.corpus, store, workers, progress, backend)
+        recipe = protocol.pretraining.recipe(protocol.corpus, arm, seed)
+        train_s = train_run(recipe, store, run_dir, progress)
+        facts = training_facts(run_dir)
+        if done is None:
+            run = {"arm": arm, "seed": seed, "stage": "pretraining", "train_s": train_s}
+            folder.save(name, run | facts)
+        elif facts["weights_sha256"] != done["weights_sha256"]:
+            raise RuntimeError(
+                f"{name}: pretrained again here, its weights' sha256 is "
+                f"{facts['weights_sha256']}, not the recorded {done['weights_sha256']} (another "
+                f"CPU or library version computes other bits); {run_dir / 'model'} is a "
+                f"different model, so its fine-tuned arms would not start from the pretraining "
+                f"their results name: run on a machine like its 'training_machine', or move "
+                f"{folder.path(name)} aside with the fine-tuned arms that started from it and "
+                f"run them all again"
+            )
     return run_dir
 
 
@@ -288,34 +291,34 @@ def finetune_run(
     """Fine-tune one arm on the target's first ``demos`` trajectories and evaluate it, unless
     its results are in."""
     name = protocol.run_name(init, arm, demos, seed)
-    if folder.load(name) is not None:
-        return
-    recording = protocol.recording(demos)
-    store = store_of(out, recording)
-    record(recording, store, workers, progress, backend)
-    source = ""
-    if init == "pretrained":
-        pretrained = pretrain_run(
-            protocol, folder, out, arm, seed, workers, progress, backend, weights=True
-        )
-        source = str(pretrained / "model")
-    recipe = protocol.finetune_recipe(arm, seed, source)
-    run_dir = out / "runs" / name
-    train_s = train_run(recipe, store, run_dir, progress)
-    counts, episodes = evaluate_run(
-        run_dir / "model",
-        out / "eval" / name,
-        protocol.views,
-        recording,
-        protocol.evaluation,
-        workers,
-        progress,
-        backend,
-    )
-    facts = {"init": init, "arm": arm, "demos": demos, "seed": seed, "train_s": train_s}
-    folder.save(name, facts | training_facts(run_dir) | counts, episodes)
-    if progress:
-        print(f"{name}: {counts['successes']}/{counts['episodes']}")
+    with claimed(out, name) as ours:
+        if ours and folder.load(name) is None:  # not finished by another process meanwhile
+            recording = protocol.recording(demos)
+            store = store_of(out, recording)
+            record(recording, store, workers, progress, backend)
+            source = ""
+            if init == "pretrained":
+                pretrained = pretrain_run(
+                    protocol, folder, out, arm, seed, workers, progress, backend, weights=True
+                )
+                source = str(pretrained / "model")
+            recipe = protocol.finetune_recipe(arm, seed, source)
+            run_dir = out / "runs" / name
+            train_s = train_run(recipe, store, run_dir, progress)
+            counts, episodes = evaluate_run(
+                run_dir / "model",
+                out / "eval" / name,
+                protocol.views,
+                recording,
+                protocol.evaluation,
+                workers,
+                progress,
+                backend,
+            )
+            facts = {"init": init, "arm": arm, "demos": demos, "seed": seed, "train_s": train_s}
+            folder.save(name, facts | training_facts(run_dir) | counts, episodes)
+            if progress:
+                print(f"{name}: {counts['successes']}/{counts['episodes']}")
 
 
 PILOT_SEED = 100  # not a protocol seed: the pilot sets the protocol's pretraining length and size
