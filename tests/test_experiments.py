@@ -6,6 +6,7 @@ import hashlib
 import json
 import subprocess
 import sys
+import threading
 
 import pytest
 from safetensors.torch import load_file
@@ -15,7 +16,7 @@ pytest.importorskip("libero.libero", reason="needs the sim extra")
 
 from fourdvla.cli import main
 from fourdvla.experiments import ChaosProtocol, MVBenchProtocol, run_chaos, run_mvbench
-from fourdvla.experiments.common import seeds_to_run
+from fourdvla.experiments.common import record, seeds_to_run, store_of
 from fourdvla.experiments.history import HistoryProtocol
 from fourdvla.experiments.results import (
     ResultsFolder,
@@ -107,6 +108,25 @@ def test_a_run_another_driver_is_running_is_left_to_it(quick):
     assert again["weights_sha256"] == finished["weights_sha256"]
     assert again["per_view"] == finished["per_view"]
 
+
+
+def test_a_store_another_driver_is_recording_is_waited_for(quick):
+    root, _ = quick
+    out, recording = root / "out", ChaosProtocol.quick().recording
+    store = store_of(out, recording)
+    command = [sys.executable, "-c", HOLD, str(out), store.name]
+    holder = subprocess.Popen(command, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    recorder = threading.Thread(target=record, args=(recording, store, 0, False))
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        recorder.start()
+        recorder.join(timeout=3)
+        assert recorder.is_alive()  # waiting for the other recorder, not recording beside it
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=60)
+    recorder.join(timeout=60)
+    assert not recorder.is_alive()  # the store was full: nothing left to record
 
 def test_mvbench_quick_evaluates_training_and_test_views(quick):
     root, _ = quick

@@ -353,7 +353,13 @@ def record(
     """Record the trajectories the store lacks (over ``workers`` of ``backend``); with none
     lacking, no simulator worker starts (every resumed experiment, and the demo, which times
     this stage, call it again). Episodes already there that were recorded otherwise (another
-    render mode or size) are refused."""
+    render mode or size) are refused. A second driver on this machine that needs the same
+    store waits for the first to finish recording it rather than record it twice."""
+    with claimed(store.parent, store.name, wait=True):
+        _record_missing(recording, store, workers, progress, backend)
+
+
+def _record_missing(recording: Recording, store: Path, workers, progress, backend) -> None:
     recorded = EpisodeStore(store) if (store / "store.json").exists() else ()
     for job in (job for job in recording.jobs(store) if job.name in recorded):
         differ = recorded_otherwise(recorded, job)
