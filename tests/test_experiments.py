@@ -109,7 +109,6 @@ def test_a_run_another_driver_is_running_is_left_to_it(quick):
     assert again["per_view"] == finished["per_view"]
 
 
-
 def test_a_store_another_driver_is_recording_is_waited_for(quick):
     root, _ = quick
     out, recording = root / "out", ChaosProtocol.quick().recording
@@ -127,6 +126,7 @@ def test_a_store_another_driver_is_recording_is_waited_for(quick):
         holder.wait(timeout=60)
     recorder.join(timeout=60)
     assert not recorder.is_alive()  # the store was full: nothing left to record
+
 
 def test_mvbench_quick_evaluates_training_and_test_views(quick):
     root, _ = quick
