@@ -14,7 +14,7 @@ pytest.importorskip("libero.libero", reason="needs the sim extra")
 from fourdvla.data.store import EpisodeStore
 from fourdvla.experiments.common import record, store_of
 from fourdvla.experiments.pretrain import PretrainProtocol, run_pretrain
-from fourdvla.experiments.pretrain_report import goals
+from fourdvla.experiments.pretrain_report import goals, table
 from fourdvla.experiments.results import protocol_id
 from fourdvla.sim.cameras import LIBERO_TABLETOP_RIG, TRAIN_AZIMUTHS, RandomViews
 
@@ -72,7 +72,11 @@ def test_quick_pretrains_two_models_and_fine_tunes_four_arms(quick):
     assert set(cells["scratch-rgb"]) == {"offset0", "offset5", "offset30", "in_view", "cross_view"}
     for plot in ("dose_response.png", "pretraining_loss.png"):
         assert (results / plot).stat().st_size > 1000
-    assert "### Fine-tuned on 2 target demonstrations" in (results / "table.md").read_text()
+    written = (results / "table.md").read_text()
+    assert "### Fine-tuned on 2 target demonstrations" in written and "so far" not in written
+    # While seeds are missing, a goal's verdict says it is on the seeds now in.
+    partial = table(PretrainProtocol.quick(), summary | {"complete": False})
+    assert "**met so far**" in partial or "**not met so far**" in partial
 
 
 @pytest.mark.slow  # about a minute: two more pretrainings of four steps, one arm again

@@ -199,8 +199,11 @@ def table(protocol: PretrainProtocol, summary: dict) -> str:
                 f"| {name} | " + " | ".join(row) + f" | {seeds} | {crashes(cell['in_view'])} |"
             )
         lines += ["", tests_table(part["tests"]), "Goals (set before any run):", ""]
+        so_far = "" if summary["complete"] else " so far"  # a verdict on the seeds now in
         for goal, result in part["goals"].items():
-            met = {True: "met", False: "not met", None: "not yet testable"}[result["met"]]
+            met = {True: f"met{so_far}", False: f"not met{so_far}", None: "not yet testable"}[
+                result["met"]
+            ]
             lines.append(f"- {goal}: **{met}**")
         lines.append("")
     finals = summary["pretraining_final_loss"]
