@@ -108,6 +108,10 @@ def test_a_fresh_machine_pretrains_again_to_the_recorded_weights(quick):
     shutil.rmtree(out / "runs" / "pretrain-3d_seed0")
     with pytest.raises(RuntimeError, match="not the recorded 0000"):
         pretrain_run(protocol, folder, out, "3d", 0, 0, False, weights=True)
+    # The rejected model is kept, and stays rejected when the driver is run again.
+    assert (out / "runs" / "pretrain-3d_seed0" / "model" / "model.safetensors").exists()
+    with pytest.raises(RuntimeError, match="not the recorded 0000"):
+        pretrain_run(protocol, folder, out, "3d", 0, 0, False, weights=True)
     (results / "pretrain-3d_seed0.json").write_text(json.dumps(recorded))
 
 

@@ -33,12 +33,13 @@ from fourdvla.experiments.common import (
     PRIMARY,
     Evaluation,
     Recording,
+    Run,
     Training,
     claimed,
-    evaluate_run,
     record,
     seeds_to_run,
     store_of,
+    train_and_test,
     train_run,
     training_facts,
 )
@@ -254,27 +255,28 @@ def pretrain_run(
     weights: bool = False,
 ) -> Path:
     """Pretrain one model on the corpus (recorded once), unless its results are in; returns
-    its run folder. With ``weights`` (a fine-tuning starts from it), a finished run whose
-    model is not on this machine (results are committed, checkpoints are not) is pretrained
-    again and must come out with the recorded weights' sha256: a fine-tuned arm then starts
-    from the very model its pretraining results describe."""
+    its run folder. With ``weights`` (a fine-tuning starts from it), the model must be on this
+    machine with the recorded weights' sha256: one missing (results are committed, checkpoints
+    are not) is pretrained again, and other bits raise, this time and every time after, so a
+    fine-tuned arm starts from the very model its pretraining results describe."""
     name = protocol.pretrain_name(arm, seed)
     run_dir = out / "runs" / name
     with claimed(out, name, wait=True):  # a fine-tuning waits for the pretraining it starts from
         done = folder.load(name)
-        if done is not None and (not weights or (run_dir / "model" / "model.safetensors").exists()):
+        if done is not None and not weights:
             return run_dir
-        store = store_of(out, protocol.corpus)
-        record(protocol.corpus, store, workers, progress, backend)
-        recipe = protocol.pretraining.recipe(protocol.corpus, arm, seed)
-        train_s = train_run(recipe, store, run_dir, progress)
+        if done is None or not (run_dir / "model" / "model.safetensors").exists():
+            store = store_of(out, protocol.corpus)
+            record(protocol.corpus, store, workers, progress, backend)
+            recipe = protocol.pretraining.recipe(protocol.corpus, arm, seed)
+            train_s = train_run(recipe, store, run_dir, progress)
         facts = training_facts(run_dir)
         if done is None:
             run = {"arm": arm, "seed": seed, "stage": "pretraining", "train_s": train_s}
             folder.save(name, run | facts)
         elif facts["weights_sha256"] != done["weights_sha256"]:
             raise RuntimeError(
-                f"{name}: pretrained again here, its weights' sha256 is "
+                f"{name}: the model here, pretrained again, has weights' sha256 "
                 f"{facts['weights_sha256']}, not the recorded {done['weights_sha256']} (another "
                 f"CPU or library version computes other bits); {run_dir / 'model'} is a "
                 f"different model, so its fine-tuned arms would not start from the pretraining "
@@ -302,23 +304,11 @@ def finetune_run(
                     protocol, folder, out, arm, seed, workers, progress, backend, weights=True
                 )
                 source = str(pretrained / "model")
+            facts = {"init": init, "arm": arm, "demos": demos, "seed": seed}
             recipe = protocol.finetune_recipe(arm, seed, source)
-            run_dir = out / "runs" / name
-            train_s = train_run(recipe, store, run_dir, progress)
-            counts, episodes = evaluate_run(
-                run_dir / "model",
-                out / "eval" / name,
-                protocol.views,
-                recording,
-                protocol.evaluation,
-                workers,
-                progress,
-                backend,
-            )
-            facts = {"init": init, "arm": arm, "demos": demos, "seed": seed, "train_s": train_s}
-            folder.save(name, facts | training_facts(run_dir) | counts, episodes)
-            if progress:
-                print(f"{name}: {counts['successes']}/{counts['episodes']}")
+            run = Run(name, recipe, protocol.views, facts, train_dir=name, eval_dir=name)
+            pool = (workers, progress, backend)
+            train_and_test(run, folder, store, recording, protocol.evaluation, out, *pool)
 
 
 PILOT_SEED = 100  # not a protocol seed: the pilot sets the protocol's pretraining length and size
