@@ -281,6 +281,39 @@ def test_recording_starts_no_worker_when_the_store_has_every_trajectory(tmp_path
         record(recording, store_dir, workers=-1, progress=False)
 
 
+def test_a_trajectory_the_expert_failed_is_remembered_and_not_rolled_out_again(tmp_path):
+    from fourdvla.data.store import EpisodeStore
+    from fourdvla.experiments.common import EXPERT_FAILED, expert_failures
+    from fourdvla.experiments.pretrain import Corpus
+
+    # The one corpus trajectory the expert fails (the expert is deterministic, the views and
+    # the image size do not change what it does).
+    corpus = Corpus(tasks=(("libero_spatial", 4),), init_states=(1,), size=32)
+    store = tmp_path / "episodes"
+    record(corpus, store, workers=0, progress=False)
+    assert len(EpisodeStore(store)) == 0
+    assert expert_failures(store) == {
+        "libero_spatial_task04_init01": "the expert's rollout failed the task"
+    }
+    assert json.loads((store / EXPERT_FAILED).read_text()) == expert_failures(store)
+    # workers=-1 is refused by the worker pool: the second call must not roll it out again
+    record(corpus, store, workers=-1, progress=False)
+
+
+def test_a_remembered_expert_failure_is_skipped_and_the_other_trajectories_recorded(tmp_path):
+    from fourdvla.experiments.common import EXPERT_FAILED, Recording
+
+    recording = Recording(init_states=(0, 1), pool=(0, 60), views_per_trajectory=1, size=32)
+    store = tmp_path / "episodes"
+    first, second = (job.name for job in recording.jobs(store))
+    store.mkdir()
+    (store / EXPERT_FAILED).write_text(json.dumps({first: "the expert's rollout failed"}))
+    with pytest.raises(ValueError, match="workers: must be >= 0"):  # the second is missing
+        record(recording, store, workers=-1, progress=False)
+    (store / EXPERT_FAILED).write_text(json.dumps({first: "failed", second: "failed"}))
+    record(recording, store, workers=-1, progress=False)  # nothing left to roll out: no pool
+
+
 def test_seed_level_tests_against_a_direct_computation():
     from itertools import combinations
 

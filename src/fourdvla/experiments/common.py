@@ -347,14 +347,19 @@ def store_of(out: Path, recording) -> Path:
     return store
 
 
+EXPERT_FAILED = "expert_failed.json"  # in a store: {trajectory: why the expert left it out}
+
+
 def record(
     recording: Recording, store: Path, workers: int, progress: bool, backend: Backend = LOCAL
 ) -> None:
     """Record the trajectories the store lacks (over ``workers`` of ``backend``); with none
     lacking, no simulator worker starts (every resumed experiment, and the demo, which times
-    this stage, call it again). Episodes already there that were recorded otherwise (another
-    render mode or size) are refused. A second driver on this machine that needs the same
-    store waits for the first to finish recording it rather than record it twice."""
+    this stage, call it again). A trajectory the expert failed is left out and remembered in
+    the store's ``expert_failed.json``, so it is not rolled out again (the expert is
+    deterministic). Episodes already there that were recorded otherwise (another render mode or
+    size) are refused. A second driver on this machine that needs the same store waits for the
+    first to finish recording it rather than record it twice."""
     with claimed(store.parent, store.name, wait=True):
         _record_missing(recording, store, workers, progress, backend)
 
@@ -365,16 +370,30 @@ def _record_missing(recording: Recording, store: Path, workers, progress, backen
         differ = recorded_otherwise(recorded, job)
         if differ:  # one experiment never mixes render modes or sizes
             raise ValueError(f"out: {store} holds {job.name} recorded otherwise ({differ})")
-    jobs = [job for job in recording.jobs(store) if job.name not in recorded]
+    expert_failed = expert_failures(store)
+    jobs = [
+        job
+        for job in recording.jobs(store)
+        if job.name not in recorded and job.name not in expert_failed
+    ]
     if not jobs:
         return
     rows = record_all(jobs, workers=workers, progress=progress, backend=backend)
+    dropped = {r["name"]: r["reason"] for r in rows if r["status"] == "skipped"}
+    if dropped:  # the arms still share the same data, so go on, but say so
+        write_atomic(
+            store / EXPERT_FAILED, json.dumps({**expert_failed, **dropped}, indent=2) + "\n"
+        )
+        print(f"recording: the expert failed {len(dropped)} trajectories, left out: {[*dropped]}")
     failed = [r for r in rows if r["status"] == "failed"]
     if failed:
         raise RuntimeError(f"recording failed: {failed[0]['name']}: {failed[0]['reason']}")
-    dropped = [r["name"] for r in rows if r["status"] == "skipped"]
-    if dropped:  # the expert failed: the arms still share the same data, so go on, but say so
-        print(f"recording: the expert failed {len(dropped)} trajectories, left out: {dropped}")
+
+
+def expert_failures(store: Path) -> dict[str, str]:
+    """The trajectories a store's recording left out because the expert failed them, with why."""
+    path = store / EXPERT_FAILED
+    return json.loads(path.read_text()) if path.exists() else {}
 
 
 def train_run(recipe, store: Path, run: Path, progress: bool) -> float:
