@@ -16,7 +16,6 @@ Outputs: one JSON per (arm, level, seed) run in the results folder, then ``summa
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -144,10 +143,7 @@ def summarise(protocol: ChaosProtocol, folder: ResultsFolder) -> dict:
         "cells": cells,
         "tests": comparisons(protocol, cells),
     }
-    folder.root.mkdir(parents=True, exist_ok=True)
-    (folder.root / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    tests = tests_table(summary["tests"])
-    (folder.root / "table.md").write_text(table(protocol, cells) + "\n" + tests)
+    folder.write_summary(summary, table(protocol, cells) + "\n" + tests_table(summary["tests"]))
     plot(protocol, cells, folder.root / "chaos.png")
     return summary
 

@@ -21,7 +21,6 @@ Outputs: one JSON per (arm, seed) run, then ``summary.json``, ``table.md`` and `
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -277,10 +276,7 @@ def summarise(protocol: HistoryProtocol, folder: ResultsFolder) -> dict:
         "cells": cells,
         "tests": comparisons(protocol, cells),
     }
-    folder.root.mkdir(parents=True, exist_ok=True)
-    (folder.root / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    tests = tests_table(summary["tests"])
-    (folder.root / "table.md").write_text(table(protocol, cells) + "\n" + tests)
+    folder.write_summary(summary, table(protocol, cells) + "\n" + tests_table(summary["tests"]))
     plot(protocol, cells, folder.root / "history.png")
     return summary
 

@@ -13,7 +13,6 @@ run into one ``--out``. Outputs: one JSON per (arm, seed) run, then ``summary.js
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -140,11 +139,7 @@ def summarise(protocol: MVBenchProtocol, folder: ResultsFolder) -> dict:
         summary["cross_view_gap_points"] = (
             arms["3d"]["cross_view"]["pc_success"] - arms["rgb"]["cross_view"]["pc_success"]
         )
-    folder.root.mkdir(parents=True, exist_ok=True)
-    (folder.root / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (folder.root / "table.md").write_text(
-        table(protocol, arms) + "\n" + tests_table(summary["tests"])
-    )
+    folder.write_summary(summary, table(protocol, arms) + "\n" + tests_table(summary["tests"]))
     polar(protocol, arms, folder.root / "mvbench_polar.png")
     return summary
 

@@ -13,7 +13,6 @@ The goals (fixed with the protocol; an unmet goal is reported as such):
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -165,9 +164,7 @@ def summarise(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
             for arm, curves in losses.items()
         },
     }
-    folder.root.mkdir(parents=True, exist_ok=True)
-    (folder.root / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (folder.root / "table.md").write_text(table(protocol, summary))
+    folder.write_summary(summary, table(protocol, summary))
     dose_plot(protocol, by_demos, folder.root / "dose_response.png")
     loss_plot(losses, folder.root / "pretraining_loss.png")
     return summary

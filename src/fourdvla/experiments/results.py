@@ -228,6 +228,13 @@ class ResultsFolder:
         with_its_seeds = dataclasses.replace(self.protocol, seeds=tuple(stored["seeds"]))
         return protocol_id(with_its_seeds) == result.get("protocol_id")
 
+    def write_summary(self, summary: dict, table: str) -> None:
+        """Write the experiment's ``summary.json`` and ``table.md`` (each through a temporary
+        file: a report cut short leaves the previous one whole)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        write_atomic(self.root / "summary.json", json.dumps(summary, indent=2) + "\n")
+        write_atomic(self.root / "table.md", table)
+
     def save(self, run: str, result: dict, episodes: list[dict] = ()) -> dict:
         """Write a finished run's results (and its episodes' records first: a results file
         never names records that are not there)."""
