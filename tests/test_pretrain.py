@@ -178,6 +178,14 @@ def test_the_protocol_offsets_and_goals():
     cells["scratch-3d"]["in_view"] = cell([15, 16, 15])  # 3D from scratch as good: 1 and 4 fail
     met = {name.split()[0]: result["met"] for name, result in goals(cells).items()}
     assert met == {"1": False, "2": True, "3": True, "4": False}
+    # Both pretrained arms at 0 cross-view at every seed: Welch's test is undefined (no
+    # spread), but 3D is not above RGB, so goal 2 is not met rather than untestable.
+    for name in cells:
+        cells[name]["cross_view"] = cell([0, 0, 0])
+    met = {name.split()[0]: result["met"] for name, result in goals(cells).items()}
+    assert met == {"1": False, "2": False, "3": False, "4": False}
+    cells["pretrained-3d"]["in_view"] = cell([17])  # above, but one seed: no Welch test
+    assert goals(cells)["1 pretraining + 3D above 3D from scratch, in-view"]["met"] is None
 
 
 def test_the_pilot_report_reads_the_finished_runs_loss_curves(tmp_path):

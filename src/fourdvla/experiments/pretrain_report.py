@@ -77,11 +77,15 @@ def goals(cells: dict) -> dict[str, dict]:
         return None
 
     def above(t):
-        """Seed-level: the difference positive and Welch's p below ALPHA (None: untestable,
-        one seed a side)."""
+        """Seed-level: the difference positive and Welch's p below ALPHA. Not above when the
+        difference is not positive, whatever the spread (every seed of both arms at 0, say);
+        None (untestable) when it is but Welch's test is undefined (one seed a side, or no
+        spread in either arm)."""
+        if t["difference_points"] <= 0:
+            return False
         if t["welch_p"] is None:
             return None
-        return t["difference_points"] > 0 and t["welch_p"] < ALPHA
+        return t["welch_p"] < ALPHA
 
     out = {}
     t1 = test("pretrained-3d", "scratch-3d", "in_view")
