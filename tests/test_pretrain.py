@@ -74,6 +74,10 @@ def test_quick_pretrains_two_models_and_fine_tunes_four_arms(quick):
         assert (results / plot).stat().st_size > 1000
     written = (results / "table.md").read_text()
     assert "### Fine-tuned on 2 target demonstrations" in written and "so far" not in written
+    # Each fine-tuned arm's loss windows, and the line saying them.
+    windows = summary["demos"]["2"]["finetuning_loss"]
+    assert set(windows) == set(cells) and all(set(w) == {"0"} for w in windows.values())
+    assert "Fine-tuning loss, mean of the first 100 steps" in written
     # While seeds are missing, a goal's verdict says it is on the seeds now in.
     partial = table(PretrainProtocol.quick(), summary | {"complete": False})
     assert "**met so far**" in partial or "**not met so far**" in partial
@@ -186,6 +190,17 @@ def test_the_protocol_offsets_and_goals():
     assert met == {"1": False, "2": False, "3": False, "4": False}
     cells["pretrained-3d"]["in_view"] = cell([17])  # above, but one seed: no Welch test
     assert goals(cells)["1 pretraining + 3D above 3D from scratch, in-view"]["met"] is None
+
+
+def test_loss_windows_average_the_first_and_last_hundred_steps():
+    from fourdvla.experiments.pretrain_report import loss_windows
+
+    steps = list(range(10, 1001, 10))  # as logged: every 10th step
+    curve = {"step": steps, "loss": [1000.0 - s for s in steps]}
+    first, last = loss_windows(curve)
+    assert first == pytest.approx(sum(1000 - s for s in range(10, 101, 10)) / 10)
+    assert last == pytest.approx(sum(1000 - s for s in range(910, 1001, 10)) / 10)
+    assert loss_windows({"step": [4], "loss": [1.5]}) == (1.5, 1.5)  # shorter than a window
 
 
 def test_the_pilot_report_reads_the_finished_runs_loss_curves(tmp_path):

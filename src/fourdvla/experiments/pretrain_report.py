@@ -1,6 +1,8 @@
 """The pretraining experiment's report: each arm's success by offset from the training views,
 pooled over seeds with exact intervals, the seed-level tests of the goals set before any run,
-the dose-response plot of the four arms and the pretraining loss curves of both models.
+the dose-response plot of the four arms, the pretraining loss curves of both models, and each
+run's mean loss over its first and last 100 steps (pretraining can speed the start of a
+fine-tuning and still end it higher).
 
 The goals (fixed with the protocol; an unmet goal is reported as such):
 
@@ -136,6 +138,30 @@ def comparisons(cells: dict) -> dict[str, dict]:
     return tests
 
 
+WINDOW = 100  # steps a loss is averaged over: a logged step's loss is one batch's
+
+
+def loss_windows(curve: dict) -> tuple[float, float]:
+    """The mean logged loss of a run's first ``WINDOW`` steps and of its last ``WINDOW`` (steps
+    count from 1; a run shorter than that has one window)."""
+    step, loss = np.asarray(curve["step"]), np.asarray(curve["loss"])
+    first = loss[step <= WINDOW]
+    last = loss[step > step.max() - WINDOW]
+    return float(first.mean()), float(last.mean())
+
+
+def finetuning_losses(protocol: PretrainProtocol, folder: ResultsFolder, demos: int) -> dict:
+    """arm -> each finished seed's (first, last) ``loss_windows`` of its fine-tuning."""
+    out = {}
+    for init in INITS:
+        for arm in ARMS:
+            found = [folder.load(protocol.run_name(init, arm, demos, s)) for s in protocol.seeds]
+            runs = [r for r in found if r is not None]
+            if runs:
+                out[f"{init}-{arm}"] = {str(r["seed"]): loss_windows(r["losses"]) for r in runs}
+    return out
+
+
 def pretraining_losses(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
     """arm -> each finished seed's pretraining loss curve."""
     out = {}
@@ -160,11 +186,16 @@ def summarise(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
         ),
         "view_groups": {str(d): list(v) for d, v in protocol.view_groups().items()},
         "demos": {
-            str(d): {"arms": cells, "tests": comparisons(cells), "goals": goals(cells)}
+            str(d): {
+                "arms": cells,
+                "tests": comparisons(cells),
+                "goals": goals(cells),
+                "finetuning_loss": finetuning_losses(protocol, folder, d),
+            }
             for d, cells in by_demos.items()
         },
-        "pretraining_final_loss": {
-            arm: {seed: curve["loss"][-1] for seed, curve in curves.items()}
+        "pretraining_loss_last_100": {
+            arm: {seed: loss_windows(curve)[1] for seed, curve in curves.items()}
             for arm, curves in losses.items()
         },
     }
@@ -206,10 +237,20 @@ def table(protocol: PretrainProtocol, summary: dict) -> str:
                 result["met"]
             ]
             lines.append(f"- {goal}: **{met}**")
-        lines.append("")
-    finals = summary["pretraining_final_loss"]
+        windows = part["finetuning_loss"]
+        lines += [
+            "",
+            f"Fine-tuning loss, mean of the first {WINDOW} steps -> of the last {WINDOW}, per "
+            "seed: "
+            + "; ".join(
+                f"{name} " + ", ".join(f"{a:.2f} -> {b:.2f}" for a, b in seeds.values())
+                for name, seeds in windows.items()
+            ),
+            "",
+        ]
+    finals = summary["pretraining_loss_last_100"]
     lines.append(
-        "Pretraining loss at the last step, per seed: "
+        f"Pretraining loss, mean of the last {WINDOW} steps, per seed: "
         + "; ".join(
             f"{arm} " + ", ".join(f"{v:.3f}" for v in seeds.values())
             for arm, seeds in finals.items()
