@@ -1,8 +1,8 @@
 """The pretraining experiment's report: each arm's success by offset from the training views,
 pooled over seeds with exact intervals, the seed-level tests of the goals set before any run,
 the dose-response plot of the four arms, the pretraining loss curves of both models, and each
-run's mean loss over its first and last 100 steps (pretraining can speed the start of a
-fine-tuning and still end it higher).
+fine-tuned run's mean loss over its first and last 100 steps (where a pretrained arm's
+fine-tuning starts and ends beside the same arm's from scratch).
 
 The goals (fixed with the protocol; an unmet goal is reported as such):
 
@@ -48,25 +48,30 @@ def report(protocol: PretrainProtocol, results: str | Path) -> dict:
     return summarise(protocol, ResultsFolder(results, protocol, "pretrain"))
 
 
-def arm_cells(protocol: PretrainProtocol, folder: ResultsFolder, demos: int) -> dict:
-    """arm -> {"offset<d>": pooled cell, "in_view", "cross_view"} over the finished seeds."""
-    groups = protocol.view_groups()
-    cross = [v for d, names in groups.items() if d >= 15 for v in names]
-    cells = {}
+def finished_arms(protocol: PretrainProtocol, folder: ResultsFolder, demos: int) -> dict:
+    """arm ("scratch-rgb", ...) -> the results of its finished seeds, for arms with any."""
+    out = {}
     for init in INITS:
         for arm in ARMS:
             found = [folder.load(protocol.run_name(init, arm, demos, s)) for s in protocol.seeds]
-            runs = [r for r in found if r is not None]
-            if not runs:
-                continue
-            cell = {
-                f"offset{d}": pooled([subset(r, names) for r in runs])
-                for d, names in groups.items()
-            }
-            cell["in_view"] = cell["offset0"]
-            if cross:
-                cell["cross_view"] = pooled([subset(r, cross) for r in runs])
-            cells[f"{init}-{arm}"] = cell
+            if runs := [r for r in found if r is not None]:
+                out[f"{init}-{arm}"] = runs
+    return out
+
+
+def arm_cells(protocol: PretrainProtocol, arms: dict) -> dict:
+    """arm -> {"offset<d>": pooled cell, "in_view", "cross_view"} over the ``finished_arms``."""
+    groups = protocol.view_groups()
+    cross = [v for d, names in groups.items() if d >= 15 for v in names]
+    cells = {}
+    for name, runs in arms.items():
+        cell = {
+            f"offset{d}": pooled([subset(r, names) for r in runs]) for d, names in groups.items()
+        }
+        cell["in_view"] = cell["offset0"]
+        if cross:
+            cell["cross_view"] = pooled([subset(r, cross) for r in runs])
+        cells[name] = cell
     return cells
 
 
@@ -150,16 +155,12 @@ def loss_windows(curve: dict) -> tuple[float, float]:
     return float(first.mean()), float(last.mean())
 
 
-def finetuning_losses(protocol: PretrainProtocol, folder: ResultsFolder, demos: int) -> dict:
+def finetuning_losses(arms: dict) -> dict:
     """arm -> each finished seed's (first, last) ``loss_windows`` of its fine-tuning."""
-    out = {}
-    for init in INITS:
-        for arm in ARMS:
-            found = [folder.load(protocol.run_name(init, arm, demos, s)) for s in protocol.seeds]
-            runs = [r for r in found if r is not None]
-            if runs:
-                out[f"{init}-{arm}"] = {str(r["seed"]): loss_windows(r["losses"]) for r in runs}
-    return out
+    return {
+        name: {str(r["seed"]): loss_windows(r["losses"]) for r in runs}
+        for name, runs in arms.items()
+    }
 
 
 def pretraining_losses(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
@@ -173,7 +174,8 @@ def pretraining_losses(protocol: PretrainProtocol, folder: ResultsFolder) -> dic
 
 def summarise(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
     """summary.json, table.md and the two plots from every finished run."""
-    by_demos = {demos: arm_cells(protocol, folder, demos) for demos in protocol.demos}
+    finished = {demos: finished_arms(protocol, folder, demos) for demos in protocol.demos}
+    by_demos = {demos: arm_cells(protocol, arms) for demos, arms in finished.items()}
     losses = pretraining_losses(protocol, folder)
     summary = {
         "experiment": "pretrain",
@@ -190,7 +192,7 @@ def summarise(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
                 "arms": cells,
                 "tests": comparisons(cells),
                 "goals": goals(cells),
-                "finetuning_loss": finetuning_losses(protocol, folder, d),
+                "finetuning_loss": finetuning_losses(finished[d]),
             }
             for d, cells in by_demos.items()
         },
