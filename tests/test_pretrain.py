@@ -203,6 +203,20 @@ def test_loss_windows_average_the_first_and_last_hundred_steps():
     assert loss_windows({"step": [4], "loss": [1.5]}) == (1.5, 1.5)  # shorter than a window
 
 
+def test_the_running_mean_is_the_mean_of_the_hundred_steps_up_to_each_logged_step():
+    from fourdvla.experiments.pretrain_report import loss_windows, running_mean
+
+    rng = np.random.default_rng(0)
+    steps = list(range(10, 3001, 10))
+    curve = {"step": steps, "loss": list(rng.uniform(1, 2, len(steps)))}
+    step, mean = running_mean(curve)
+    assert step[0] == 100 and step[-1] == 3000 and len(mean) == len(steps) - 9
+    at = steps.index(2000)  # the steps 1910..2000, by hand
+    assert mean[list(step).index(2000)] == pytest.approx(np.mean(curve["loss"][at - 9 : at + 1]))
+    assert mean[-1] == pytest.approx(loss_windows(curve)[1])  # the last window, both ways
+    assert running_mean({"step": [4], "loss": [1.5]})[1].tolist() == [1.5]
+
+
 def test_the_pilot_report_reads_the_finished_runs_loss_curves(tmp_path):
     from fourdvla.experiments.pretrain import PilotProtocol, pilot_report
     from fourdvla.experiments.results import ResultsFolder

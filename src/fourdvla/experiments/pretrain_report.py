@@ -290,32 +290,50 @@ def dose_plot(protocol: PretrainProtocol, by_demos: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def running_mean(curve: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(step, mean loss of the ``WINDOW`` steps up to it) along a logged loss curve: one logged
+    step's loss is one batch's, too noisy to compare two curves by."""
+    step, loss = np.asarray(curve["step"]), np.asarray(curve["loss"], dtype=float)
+    every = step[1] - step[0] if len(step) > 1 else 1  # steps between two logged losses
+    logs = int(min(len(loss), max(1, WINDOW // every)))
+    return step[logs - 1 :], np.convolve(loss, np.ones(logs) / logs, mode="valid")
+
+
 def loss_plot(losses: dict, path: Path) -> None:
-    """Both pretraining losses, each seed's curve."""
+    """Both pretraining losses per seed (running means over ``WINDOW`` steps), and per seed the
+    3D model's minus the RGB model's: a seed's two models see the same batches, so the
+    difference is what the 3D tokens change (the paper's argument predicts it below zero)."""
     import matplotlib  # the sim extra
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.8))
+    fig, (ax, diff) = plt.subplots(1, 2, figsize=(10, 3.8))
     for color, (arm, curves) in zip(("C0", "C1"), losses.items(), strict=True):
         for i, curve in enumerate(curves.values()):
             label = f"{'RGB-D spatial tokens' if ARMS[arm] else 'RGB'}" if i == 0 else None
-            ax.plot(curve["step"], curve["loss"], color=color, alpha=0.7, lw=1, label=label)
-    ax.set_yscale("log")
-    ax.set_xlabel("optimizer step")
-    ax.set_ylabel("training loss (normalised actions)")
+            ax.plot(*running_mean(curve), color=color, alpha=0.7, lw=1, label=label)
+    rgb, spatial = (losses.get(arm, {}) for arm in ARMS)  # ARMS: RGB first, then 3D
+    for seed in sorted(set(rgb) & set(spatial), key=int):
+        (step, a), (_, b) = running_mean(spatial[seed]), running_mean(rgb[seed])
+        diff.plot(step, a - b, lw=1, label=f"seed {seed}")
+    diff.axhline(0, color="k", lw=0.8)
+    ax.set_ylabel(f"training loss, mean of {WINDOW} steps")
+    diff.set_ylabel("3D minus RGB, same seed")
+    for a in (ax, diff):
+        a.set_xlabel("optimizer step")
+        if a.get_legend_handles_labels()[0]:
+            a.legend(fontsize=8)
     ax.set_title("Pretraining on the cross-scene corpus (each line a seed)", fontsize=10)
-    if any(losses.values()):
-        ax.legend(fontsize=8)
+    diff.set_title("What the 3D tokens change (below 0: lower loss)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
 def pilot_plot(losses: dict[str, dict], path: Path) -> None:
-    """The pilot's pretraining losses (run name -> its loss curve), smoothed over 10 logged
-    points, to read the length and size off."""
+    """The pilot's pretraining losses (run name -> its loss curve), running means over
+    ``WINDOW`` steps, to read the length and size off."""
     import matplotlib  # the sim extra
 
     matplotlib.use("Agg")
@@ -323,12 +341,9 @@ def pilot_plot(losses: dict[str, dict], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 3.8))
     for name, curve in losses.items():
-        window = min(10, len(curve["loss"]))
-        loss = np.convolve(curve["loss"], np.ones(window) / window, mode="valid")
-        ax.plot(curve["step"][window - 1 :], loss, label=name)
-    ax.set_yscale("log")
+        ax.plot(*running_mean(curve), label=name)
     ax.set_xlabel("optimizer step")
-    ax.set_ylabel("training loss, running mean of 10 logs")
+    ax.set_ylabel(f"training loss, mean of {WINDOW} steps")
     ax.set_title("Pretraining pilot (seed 100, not a protocol seed)", fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
