@@ -78,6 +78,13 @@ def test_quick_pretrains_two_models_and_fine_tunes_four_arms(quick):
     windows = summary["demos"]["2"]["finetuning_loss"]
     assert set(windows) == set(cells) and all(set(w) == {"0"} for w in windows.values())
     assert "Fine-tuning loss, mean of the first 100 steps" in written
+    # The run time each stage's results files record, to set beside the plan.
+    assert {k: v["runs"] for k, v in summary["run_hours"].items()} == {
+        "pretraining": 2,
+        "fine-tuning": 4,
+        "test": 4,
+    }
+    assert "Run time (the results files' `train_s`" in written
     # While seeds are missing, a goal's verdict says it is on the seeds now in.
     partial = table(PretrainProtocol.quick(), summary | {"complete": False})
     assert "**met so far**" in partial or "**not met so far**" in partial
@@ -215,6 +222,18 @@ def test_the_running_mean_is_the_mean_of_the_hundred_steps_up_to_each_logged_ste
     assert mean[list(step).index(2000)] == pytest.approx(np.mean(curve["loss"][at - 9 : at + 1]))
     assert mean[-1] == pytest.approx(loss_windows(curve)[1])  # the last window, both ways
     assert running_mean({"step": [4], "loss": [1.5]})[1].tolist() == [1.5]
+
+
+def test_run_hours_sum_each_stage_of_the_finished_runs():
+    from fourdvla.experiments.pretrain_report import run_hours
+
+    pretrainings = {"rgb": [{"train_s": 1800.0}], "3d": [{"train_s": 1800.0}, {"train_s": 3600.0}]}
+    tuned = {40: {"scratch-rgb": [{"train_s": 600.0, "eval_s": 1200.0}]}, 10: {}}
+    assert run_hours(pretrainings, tuned) == {
+        "pretraining": {"runs": 3, "hours": 2.0},
+        "fine-tuning": {"runs": 1, "hours": 600 / 3600},
+        "test": {"runs": 1, "hours": 1200 / 3600},
+    }
 
 
 def test_the_pilot_report_reads_the_finished_runs_loss_curves(tmp_path):

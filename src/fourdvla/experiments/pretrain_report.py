@@ -163,20 +163,38 @@ def finetuning_losses(arms: dict) -> dict:
     }
 
 
-def pretraining_losses(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
+def finished_pretrainings(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
+    """arm ("rgb", "3d") -> the results of its finished pretraining seeds."""
+    found = {
+        arm: [folder.load(protocol.pretrain_name(arm, s)) for s in protocol.seeds] for arm in ARMS
+    }
+    return {arm: [r for r in runs if r is not None] for arm, runs in found.items()}
+
+
+def pretraining_losses(pretrainings: dict) -> dict:
     """arm -> each finished seed's pretraining loss curve."""
-    out = {}
-    for arm in ARMS:
-        runs = [folder.load(protocol.pretrain_name(arm, s)) for s in protocol.seeds]
-        out[arm] = {str(r["seed"]): r["losses"] for r in runs if r is not None}
-    return out
+    return {arm: {str(r["seed"]): r["losses"] for r in runs} for arm, runs in pretrainings.items()}
+
+
+def run_hours(pretrainings: dict, finished: dict) -> dict:
+    """stage -> {"runs", "hours"}: the wall time the finished runs record (``train_s``, and
+    ``eval_s`` for the tests), summed, to set beside the plan's CPU-hours (the runs went two at a
+    time on two cores, each holding about one)."""
+    tuned = [r for arms in finished.values() for runs in arms.values() for r in runs]
+    stages = {
+        "pretraining": [r["train_s"] for runs in pretrainings.values() for r in runs],
+        "fine-tuning": [r["train_s"] for r in tuned],
+        "test": [r["eval_s"] for r in tuned],
+    }
+    return {stage: {"runs": len(t), "hours": sum(t) / 3600} for stage, t in stages.items()}
 
 
 def summarise(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
     """summary.json, table.md and the two plots from every finished run."""
     finished = {demos: finished_arms(protocol, folder, demos) for demos in protocol.demos}
     by_demos = {demos: arm_cells(protocol, arms) for demos, arms in finished.items()}
-    losses = pretraining_losses(protocol, folder)
+    pretrainings = finished_pretrainings(protocol, folder)
+    losses = pretraining_losses(pretrainings)
     summary = {
         "experiment": "pretrain",
         "protocol_id": folder.id,
@@ -200,6 +218,7 @@ def summarise(protocol: PretrainProtocol, folder: ResultsFolder) -> dict:
             arm: {seed: loss_windows(curve)[1] for seed, curve in curves.items()}
             for arm, curves in losses.items()
         },
+        "run_hours": run_hours(pretrainings, finished),
     }
     folder.write_summary(summary, table(protocol, summary))
     dose_plot(protocol, by_demos, folder.root / "dose_response.png")
@@ -259,6 +278,17 @@ def table(protocol: PretrainProtocol, summary: dict) -> str:
             if seeds
         )
     )
+    hours = summary["run_hours"]
+    lines += [
+        "",
+        "Run time (the results files' `train_s`, and `eval_s` for the tests): "
+        + "; ".join(
+            f"{stage} {h['runs']} runs, {h['hours']:.2f} h"
+            + (f" (mean {60 * h['hours'] / h['runs']:.0f} min)" if h["runs"] else "")
+            for stage, h in hours.items()
+        )
+        + f"; in all {sum(h['hours'] for h in hours.values()):.2f} h",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -313,7 +343,7 @@ def loss_plot(losses: dict, path: Path) -> None:
         for i, curve in enumerate(curves.values()):
             label = f"{'RGB-D spatial tokens' if ARMS[arm] else 'RGB'}" if i == 0 else None
             ax.plot(*running_mean(curve), color=color, alpha=0.7, lw=1, label=label)
-    rgb, spatial = (losses.get(arm, {}) for arm in ARMS)  # ARMS: RGB first, then 3D
+    rgb, spatial = losses.get("rgb", {}), losses.get("3d", {})
     for seed in sorted(set(rgb) & set(spatial), key=int):
         (step, a), (_, b) = running_mean(spatial[seed]), running_mean(rgb[seed])
         diff.plot(step, a - b, lw=1, label=f"seed {seed}")
